@@ -21,7 +21,8 @@ key                          publisher    subscribers                rate       
 ``path``                     coordinator  all (display, restart)     on replan  PathMessage
 ``roster``                   coordinator  all                        on change  Roster
 ``faults``                   injector     telemetry (the recording)  on event   FaultEvent
-``alive/agent/<robot>``      robot_agent  coordinator (liveliness)   token      (none)
+``alive/agent/<robot>``      robot_agent  coordinator, mocap_sim     token      (none)
+``alive/coordinator``        coordinator  mocap_sim, robot_agent     token      (none)
 ===========================  ===========  =========================  =========  ===============
 
 The truth key carries simulated ground truth for the recording and the report; controllers must
@@ -112,6 +113,11 @@ def agent_status(fleet: str, robot: str) -> str:
 def agent_alive(fleet: str, robot: str) -> str:
     """Liveliness token key of one robot's agent."""
     return _robot_key("agent_alive", fleet, robot)
+
+
+def coordinator_alive(fleet: str) -> str:
+    """Liveliness token key of the coordinator (mocap_sim waits for it before tick 0)."""
+    return _fleet_key(fleet, "alive/coordinator")
 
 
 def teleop(fleet: str) -> str:

@@ -1,0 +1,204 @@
+"""Zenoh plumbing shared by every service: loopback-only configs, sessions, and callback hand-off.
+
+Zenoh callbacks run on zenoh's threads and must not block, so they only decode and drop the message
+into a :class:`Mailbox`; the service's loop thread waits on the mailbox and does all the work
+(including every zenoh ``put`` and every Rerun call).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import socket
+import threading
+import time
+from collections import deque
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, TypeVar
+
+import zenoh
+
+from conga.messages import DecodeError, Message
+
+log = logging.getLogger(__name__)
+
+DEPLOY_DIR = Path(__file__).resolve().parents[2] / "deploy" / "zenoh"
+LOOPBACK = "127.0.0.1"
+MODES = ("peer", "router", "client")
+
+M = TypeVar("M", bound=Message)
+
+
+class BusError(RuntimeError):
+    """A bus configuration that would leave loopback, or a session that could not open."""
+
+
+def endpoint(port: int, host: str = LOOPBACK) -> str:
+    if not 0 < port < 65536:
+        raise BusError(f"port must be in 1..65535, got {port}")
+    return f"tcp/{host}:{port}"
+
+
+def free_ports(n: int) -> list[int]:
+    """``n`` distinct free TCP ports on 127.0.0.1 (held open together so they differ)."""
+    socks = []
+    try:
+        for _ in range(n):
+            s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+            s.bind((LOOPBACK, 0))
+            socks.append(s)
+        return [s.getsockname()[1] for s in socks]
+    finally:
+        for s in socks:
+            s.close()
+
+
+@dataclass(frozen=True, kw_only=True)
+class BusConfig:
+    """Where a process listens and what it connects to; explicit loopback endpoints only."""
+
+    mode: str = "peer"
+    listen: tuple[str, ...] = ()
+    connect: tuple[str, ...] = ()
+    config_file: Path | None = None
+    allow_non_loopback: bool = False
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise BusError(f"zenoh mode must be one of {MODES}, got {self.mode!r}")
+        if not self.allow_non_loopback:
+            for ep in (*self.listen, *self.connect):
+                if not ep.startswith(f"tcp/{LOOPBACK}:"):
+                    raise BusError(
+                        f"endpoint {ep!r} is not tcp/{LOOPBACK}:PORT; this deployment is "
+                        "loopback-only (pass a config file for multi-host)"
+                    )
+
+    def to_zenoh(self) -> zenoh.Config:
+        path = self.config_file or DEPLOY_DIR / f"{self.mode}.json5"
+        try:
+            config = zenoh.Config.from_file(str(path))
+        except Exception as exc:  # zenoh raises its own ZError for unreadable / invalid files
+            raise BusError(f"cannot load zenoh config {path}: {exc}") from exc
+        config.insert_json5("mode", json.dumps(self.mode))
+        config.insert_json5("scouting/multicast/enabled", "false")
+        if self.listen or self.mode != "client":
+            config.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
+        config.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
+        return config
+
+    @classmethod
+    def from_args(
+        cls, listen: Iterable[str], connect: Iterable[str], mode: str = "peer"
+    ) -> BusConfig:
+        return cls(mode=mode, listen=tuple(listen), connect=tuple(connect))
+
+
+def open_session(cfg: BusConfig) -> zenoh.Session:
+    """Open a session (use it as a context manager so declared callbacks end with it)."""
+    try:
+        return zenoh.open(cfg.to_zenoh())
+    except zenoh.ZError as exc:
+        raise BusError(f"cannot open zenoh session ({cfg}): {exc}") from exc
+
+
+class RateLimitedLog:
+    """Log a given kind of problem at most once per ``period_s``; count every occurrence."""
+
+    def __init__(self, logger: logging.Logger, period_s: float = 5.0) -> None:
+        self._log = logger
+        self._period_s = period_s
+        self._last: dict[str, float] = {}
+        self.counts: dict[str, int] = {}
+        self._lock = threading.Lock()
+
+    def warning(self, kind: str, msg: str, *args: object) -> None:
+        now = time.monotonic()
+        with self._lock:
+            self.counts[kind] = self.counts.get(kind, 0) + 1
+            last = self._last.get(kind)
+            if last is not None and now - last < self._period_s:
+                return
+            self._last[kind] = now
+            count = self.counts[kind]
+        self._log.warning(msg + " (%d so far)", *args, count)
+
+
+@dataclass
+class Mailbox:
+    """Latest-value slots (state) and FIFO queues (commands) filled by callbacks, read by the loop."""
+
+    fifo_depth: int = 256
+    _cond: threading.Condition = field(default_factory=threading.Condition)
+    _latest: dict[str, Any] = field(default_factory=dict)
+    _fifos: dict[str, deque[Any]] = field(default_factory=dict)
+    _version: int = 0
+
+    def put_latest(self, slot: str, value: Any) -> None:
+        with self._cond:
+            self._latest[slot] = value
+            self._version += 1
+            self._cond.notify_all()
+
+    def push(self, queue: str, value: Any) -> None:
+        with self._cond:
+            q = self._fifos.setdefault(queue, deque(maxlen=self.fifo_depth))
+            q.append(value)
+            self._version += 1
+            self._cond.notify_all()
+
+    def latest(self, slot: str) -> Any:
+        with self._cond:
+            return self._latest.get(slot)
+
+    def snapshot(self, prefix: str = "") -> dict[str, Any]:
+        with self._cond:
+            return {k: v for k, v in self._latest.items() if k.startswith(prefix)}
+
+    def drain(self, queue: str) -> list[Any]:
+        with self._cond:
+            q = self._fifos.get(queue)
+            if not q:
+                return []
+            items = list(q)
+            q.clear()
+            return items
+
+    def wait(self, since_version: int, timeout_s: float) -> int:
+        """Block until something new arrived after ``since_version`` (or timeout); new version."""
+        with self._cond:
+            if self._version == since_version:
+                self._cond.wait(timeout_s)
+            return self._version
+
+    def wait_for(self, predicate: Callable[[], bool], timeout_s: float) -> bool:
+        with self._cond:
+            return self._cond.wait_for(predicate, timeout_s)
+
+    def notify(self) -> None:
+        with self._cond:
+            self._version += 1
+            self._cond.notify_all()
+
+
+def decoding_callback(
+    msg_cls: type[M],
+    deliver: Callable[[M], None],
+    problems: RateLimitedLog,
+    *,
+    max_bytes: int | None = None,
+) -> Callable[[zenoh.Sample], None]:
+    """A zenoh callback that decodes ``msg_cls`` and hands it on; garbage is counted and dropped."""
+    limit = {} if max_bytes is None else {"max_bytes": max_bytes}
+
+    def callback(sample: zenoh.Sample) -> None:
+        try:
+            msg = msg_cls.decode(sample.payload.to_bytes(), **limit)
+        except DecodeError as exc:
+            problems.warning("decode", "dropped a bad message on %s: %s", sample.key_expr, exc)
+            return
+        deliver(msg)
+
+    return callback

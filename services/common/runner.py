@@ -1,0 +1,151 @@
+"""The shared shape of every service process: common arguments, a loop object, a clean stop.
+
+A service is a loop object with ``start()``, ``step(timeout_s) -> bool`` and ``close()``.
+:func:`run_service` parses the common arguments, opens the zenoh session (``with``: declared
+callbacks die with it) and the Rerun stream, turns SIGINT/SIGTERM into a clean stop, always calls
+``close()`` (which leaves the world safe: an agent sends a zero command, teleop sends stop) and
+returns the exit code.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import threading
+import traceback
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from types import FrameType
+from typing import Protocol
+
+import zenoh
+
+from conga.keys import DEFAULT_FLEET
+from conga.scenario import CLOCKS, Scenario, ScenarioError, load
+from conga.telemetry import Telemetry
+from services.common.bus import BusConfig, BusError, open_session
+
+log = logging.getLogger(__name__)
+
+
+class Service(Protocol):
+    def start(self) -> None: ...
+
+    def step(self, timeout_s: float) -> bool:
+        """Do one round of work (waiting at most ``timeout_s`` for input); False when finished."""
+        ...
+
+    def close(self) -> None: ...
+
+
+@dataclass(frozen=True, kw_only=True)
+class ServiceArgs:
+    process: str
+    scenario: Scenario
+    scenario_path: Path
+    run_dir: Path
+    run_id: str
+    fleet: str
+    bus: BusConfig
+    clock: str
+    duration_s: float
+    viewer_url: str | None
+    extra: argparse.Namespace
+
+
+def common_parser(prog: str, description: str) -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog=prog, description=description)
+    p.add_argument("scenario", type=Path, help="scenario TOML file")
+    p.add_argument("--run-dir", type=Path, default=Path("runs/adhoc"), help="where logs go")
+    p.add_argument("--run-id", default="adhoc", help="Rerun recording id shared by the run")
+    p.add_argument("--fleet", default=DEFAULT_FLEET, help="fleet id (key prefix)")
+    p.add_argument("--listen", action="append", default=[], help="zenoh endpoint to listen on")
+    p.add_argument("--connect", action="append", default=[], help="zenoh endpoint to connect to")
+    p.add_argument("--zenoh-config", type=Path, default=None, help="JSON5 config file override")
+    p.add_argument("--clock", choices=CLOCKS, default=None, help="override [run] clock")
+    p.add_argument("--duration", type=float, default=None, help="override [run] duration_s")
+    p.add_argument("--viewer-url", default=None, help="also stream to a Rerun viewer at this URL")
+    p.add_argument("--no-rrd", action="store_true", help="do not write an .rrd file")
+    p.add_argument("--log-level", default="INFO")
+    return p
+
+
+def parse_common(process: str, ns: argparse.Namespace) -> ServiceArgs:
+    scenario = load(ns.scenario)
+    clock = ns.clock or scenario.run.clock
+    duration = scenario.run.duration_s if ns.duration is None else ns.duration
+    if not duration > 0:
+        raise ScenarioError(f"--duration must be > 0, got {duration}")
+    bus = BusConfig(listen=tuple(ns.listen), connect=tuple(ns.connect), config_file=ns.zenoh_config)
+    return ServiceArgs(
+        process=process,
+        scenario=scenario,
+        scenario_path=ns.scenario,
+        run_dir=ns.run_dir,
+        run_id=ns.run_id,
+        fleet=ns.fleet,
+        bus=bus,
+        clock=clock,
+        duration_s=duration,
+        viewer_url=ns.viewer_url,
+        extra=ns,
+    )
+
+
+Factory = Callable[[ServiceArgs, zenoh.Session, Telemetry], Service]
+
+
+def run_service(
+    process: str | Callable[[argparse.Namespace], str],
+    parser: argparse.ArgumentParser,
+    factory: Factory,
+    argv: Sequence[str] | None = None,
+) -> int:
+    ns = parser.parse_args(argv)
+    name = process(ns) if callable(process) else process
+    logging.basicConfig(
+        level=getattr(logging, str(ns.log_level).upper(), logging.INFO),
+        format=f"%(asctime)s {name} %(levelname)s %(name)s: %(message)s",
+        stream=sys.stderr,
+    )
+    try:
+        args = parse_common(name, ns)
+    except (ScenarioError, BusError) as exc:
+        log.error("%s", exc)
+        return 2
+    stop = threading.Event()
+
+    def on_signal(signum: int, _frame: FrameType | None) -> None:
+        log.info("signal %s: stopping", signal.Signals(signum).name)
+        stop.set()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    args.run_dir.mkdir(parents=True, exist_ok=True)
+    rrd = None if ns.no_rrd else args.run_dir / f"{name}.rrd"
+    telemetry = Telemetry(
+        run_id=args.run_id, process=name, rrd_path=rrd, viewer_url=args.viewer_url
+    )
+    code = 0
+    try:
+        with open_session(args.bus) as session:
+            service = factory(args, session, telemetry)
+            try:
+                service.start()
+                while not stop.is_set():
+                    if not service.step(0.05):
+                        break
+            finally:
+                service.close()
+    except BusError as exc:
+        log.error("%s", exc)
+        code = 2
+    except Exception:  # a crash must still flush telemetry and give a non-zero exit code
+        log.error("crashed:\n%s", traceback.format_exc())
+        code = 1
+    finally:
+        telemetry.close()
+    return code
