@@ -8,7 +8,7 @@ SCENARIO ?= deploy/scenarios/tb3_conga.toml
 export RERUN_ANALYTICS = 0
 export RERUN_TELEMETRY_ENABLED = false
 
-.PHONY: all install lint typecheck test test-fast demo bench clean
+.PHONY: all install lint typecheck test test-fast demo sim clean
 
 all: test
 
@@ -18,6 +18,8 @@ $(BIN)/python:
 
 $(STAMP): pyproject.toml | $(BIN)/python
 	$(BIN)/python -m pip install -q -e ".[dev]"
+	# Rerun's viewer/CLI read their analytics opt-out from the user config, not the environment.
+	$(BIN)/rerun analytics disable >/dev/null
 	touch $@
 
 install: $(STAMP)
@@ -36,10 +38,10 @@ test-fast: install
 	$(BIN)/python -m pytest -q -m "not integration"
 
 demo: install
-	$(BIN)/conga demo $(SCENARIO)
+	$(BIN)/conga launch $(SCENARIO)
 
-bench: install
-	$(BIN)/conga bench
+sim: install
+	$(BIN)/conga sim $(SCENARIO)
 
 clean:
 	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache

@@ -42,3 +42,32 @@ def settle_time(
     if run_start is not None and t_next_event_s is not None:
         return run_start - t_event_s
     return None
+
+
+def align(
+    t_a: NDArray[np.int64], t_b: NDArray[np.int64]
+) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
+    """Indices of the samples two series share (equal stamps), for comparing them row by row."""
+    common, ia, ib = np.intersect1d(t_a, t_b, assume_unique=False, return_indices=True)
+    del common
+    return ia, ib
+
+
+def tracking_errors(
+    truth_xyt: FloatArray, ref_xyt: FloatArray
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Position error norm, absolute heading error and signed cross-track error (``(N, 3)`` rows).
+
+    Cross-track is the error across the reference heading (left of the path positive).
+    """
+    dx = truth_xyt[:, 0] - ref_xyt[:, 0]
+    dy = truth_xyt[:, 1] - ref_xyt[:, 1]
+    pos: FloatArray = np.hypot(dx, dy)
+    head: FloatArray = np.abs((truth_xyt[:, 2] - ref_xyt[:, 2] + np.pi) % (2 * np.pi) - np.pi)
+    th = ref_xyt[:, 2]
+    cross: FloatArray = -np.sin(th) * dx + np.cos(th) * dy
+    return pos, head, cross
+
+
+def percentile(x: FloatArray, q: float) -> float | None:
+    return float(np.percentile(x, q)) if len(x) else None

@@ -1,0 +1,276 @@
+"""`conga launch SCENARIO.toml`: spawn one process per service and robot, wait, stop, report.
+
+The launcher is the zenoh hub of the run: it listens on a free 127.0.0.1 port and every child connects
+to it (and listens on its own free port, so gossip links the children directly). Children run in a
+process group of their own (Ctrl-C reaches the launcher, which then stops them in order); each one's
+output goes to ``RUN_DIR/<process>.log``. The run ends when mocap_sim finishes the scenario's duration
+(or on SIGINT/SIGTERM, or when a child crashes): every child gets SIGTERM, then SIGKILL after a grace
+period, always by PID. Then the per-process ``.rrd`` files are merged into ``recording.rrd`` and the
+report is written.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import json
+import logging
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+import uuid
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import FrameType
+from typing import IO
+
+from conga.scenario import CLOCKS, Scenario, ScenarioError, load
+from conga.telemetry import (
+    Telemetry,
+    TelemetryError,
+    merge_recordings,
+    start_viewer_server,
+    viewer_url,
+)
+from services.common.bus import BusConfig, endpoint, free_ports, open_session
+from services.report import ReportError, format_table, report
+
+log = logging.getLogger("conga.launch")
+
+STOP_GRACE_S = 5.0
+
+
+@dataclass
+class Child:
+    name: str
+    argv: list[str]
+    log_path: Path
+    proc: subprocess.Popen[bytes] | None = None
+    log_file: IO[bytes] | None = None
+    returncode: int | None = None
+    stopped_by_us: bool = False
+
+
+@dataclass
+class Launch:
+    scenario_path: Path
+    scenario: Scenario
+    run_dir: Path
+    run_id: str
+    clock: str
+    duration_s: float
+    gui: bool = False
+    keyboard: bool = False
+    viewer_port: int | None = None
+    children: list[Child] = field(default_factory=list)
+    hub_port: int = 0
+    _pgid: int | None = None
+    _stop_requested: bool = False
+
+    # --- spawning --------------------------------------------------------------------------
+
+    def plan(self) -> None:
+        ids = self.scenario.robot_ids
+        names = ["coordinator", *(f"robot_agent_{r}" for r in ids), "teleop", "mocap_sim"]
+        ports = free_ports(len(names) + 1)
+        self.hub_port = ports[0]
+        scenario_copy = self.run_dir / "scenario.toml"
+        common = [
+            str(scenario_copy),
+            "--run-dir", str(self.run_dir),
+            "--run-id", self.run_id,
+            "--clock", self.clock,
+            "--duration", repr(self.duration_s),
+            "--connect", endpoint(self.hub_port),
+        ]  # fmt: skip
+        if self.viewer_port is not None:
+            common += ["--viewer-url", viewer_url(self.viewer_port)]
+        modules = {"coordinator": "coordinator", "teleop": "teleop", "mocap_sim": "mocap_sim"}
+        for name, port in zip(names, ports[1:], strict=True):
+            module = modules.get(name, "robot_agent")
+            argv = [sys.executable, "-m", f"services.{module}", *common, "--listen", endpoint(port)]
+            if module == "robot_agent":
+                argv += ["--robot", name.removeprefix("robot_agent_")]
+            if name == "mocap_sim" and self.gui:
+                argv.append("--gui")
+            if name == "teleop" and self.keyboard:
+                argv.append("--keyboard")
+            self.children.append(Child(name=name, argv=argv, log_path=self.run_dir / f"{name}.log"))
+
+    def spawn(self, child: Child) -> None:
+        env = dict(os.environ, RERUN_ANALYTICS="0", PYTHONUNBUFFERED="1")
+        keyboard = child.name == "teleop" and self.keyboard
+        child.log_file = child.log_path.open("ab")
+        # The keyboard teleop stays in the terminal's foreground group so it can read keys; every
+        # other child lives in the run's own process group, away from the terminal's Ctrl-C.
+        child.proc = subprocess.Popen(
+            child.argv,
+            stdin=None if keyboard else subprocess.DEVNULL,
+            stdout=child.log_file,
+            stderr=child.log_file,
+            env=env,
+            process_group=None if keyboard else (self._pgid or 0),
+        )
+        if not keyboard and self._pgid is None:
+            self._pgid = child.proc.pid
+        log.info("started %s (pid %d)", child.name, child.proc.pid)
+
+    # --- running ---------------------------------------------------------------------------
+
+    def run(self) -> int:
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(self.scenario_path, self.run_dir / "scenario.toml")
+        self.plan()
+        meta = {"run_id": self.run_id, "clock": self.clock, "scenario": self.scenario.name,
+                "duration_s": self.duration_s, "hub": endpoint(self.hub_port)}  # fmt: skip
+        (self.run_dir / "run.json").write_text(json.dumps(meta, indent=2))
+        viewer = start_viewer_server(self.viewer_port) if self.viewer_port is not None else None
+        if viewer is not None:
+            print(
+                f"live viewer: rerun --bind 127.0.0.1 --connect {viewer_url(self.viewer_port or 0)}"
+            )
+        telemetry = Telemetry(
+            run_id=self.run_id,
+            process="launcher",
+            rrd_path=self.run_dir / "launcher.rrd",
+            viewer_url=None if self.viewer_port is None else viewer_url(self.viewer_port),
+        )
+        telemetry.send_blueprint(list(self.scenario.robot_ids))
+        telemetry.log_scene({r.robot_id: r.kind for r in self.scenario.robots})
+        previous = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+        crashed: list[str] = []
+        try:
+            hub = BusConfig(listen=(endpoint(self.hub_port),))
+            with open_session(hub):
+                for child in self.children:
+                    self.spawn(child)
+                crashed = self._wait()
+                self._stop_all()
+        finally:
+            for s, h in previous.items():
+                signal.signal(s, h)
+            telemetry.close()
+            if viewer is not None:
+                _stop_process(viewer)
+        for child in self.children:
+            if child.returncode not in (0, None) and child.name not in crashed:
+                crashed.append(child.name)
+        exit_codes = {c.name: c.returncode for c in self.children}
+        meta["exit_codes"] = exit_codes
+        (self.run_dir / "run.json").write_text(json.dumps(meta, indent=2))
+        self._merge()
+        code = 0
+        if crashed:
+            for name in crashed:
+                print(
+                    f"child {name} failed (exit {exit_codes[name]}); see {self.run_dir / name}.log"
+                )
+            code = 1
+        try:
+            metrics = report(self.run_dir, clock=self.clock)
+            print(format_table(metrics))
+            print(f"run dir: {self.run_dir}  (replay: rerun {self.run_dir / 'recording.rrd'})")
+        except (ReportError, TelemetryError) as exc:
+            print(f"report failed: {exc}")
+            code = code or 1
+        return code
+
+    def _on_signal(self, signum: int, _frame: FrameType | None) -> None:
+        log.info("%s: stopping the run", signal.Signals(signum).name)
+        self._stop_requested = True
+
+    def _wait(self) -> list[str]:
+        """Until mocap_sim ends the scenario, a child fails, or we are asked to stop."""
+        while not self._stop_requested:
+            for child in self.children:
+                assert child.proc is not None
+                rc = child.proc.poll()
+                if rc is None:
+                    continue
+                child.returncode = rc
+                if child.name == "mocap_sim" and rc == 0:
+                    log.info("scenario finished")
+                    return []
+                if child.name == "teleop" and self.keyboard and rc == 0:
+                    log.info("keyboard teleop quit: ending the run")
+                    return []
+                log.error("%s exited with %s", child.name, rc)
+                return [child.name]
+            time.sleep(0.05)
+        return []
+
+    def _stop_all(self) -> None:
+        # Teleop and mocap first (stop the inputs), agents last so they send their zero commands.
+        order = sorted(self.children, key=lambda c: c.name.startswith("robot_agent"))
+        for child in order:
+            if child.proc is not None and child.proc.poll() is None:
+                child.stopped_by_us = True
+                child.proc.send_signal(signal.SIGTERM)
+        deadline = time.monotonic() + STOP_GRACE_S
+        for child in order:
+            assert child.proc is not None
+            try:
+                child.returncode = child.proc.wait(max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                log.error("%s did not stop within %.0f s: SIGKILL", child.name, STOP_GRACE_S)
+                child.proc.kill()
+                child.returncode = child.proc.wait()
+            if child.log_file is not None:
+                child.log_file.close()
+
+    def _merge(self) -> None:
+        parts = sorted(p for p in self.run_dir.glob("*.rrd") if p.name != "recording.rrd")
+        if parts:
+            merge_recordings(parts, self.run_dir / "recording.rrd")
+
+
+def _stop_process(proc: subprocess.Popen[bytes]) -> None:
+    proc.terminate()
+    try:
+        proc.wait(STOP_GRACE_S)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("scenario", type=Path)
+    p.add_argument("--run-dir", type=Path, default=None, help="default: runs/<timestamp>/")
+    p.add_argument("--clock", choices=CLOCKS, default=None, help="override [run] clock")
+    p.add_argument("--duration", type=float, default=None, help="override [run] duration_s")
+    p.add_argument("--viewer", action="store_true", help="stream live to a Rerun viewer server")
+    p.add_argument("--viewer-port", type=int, default=9876)
+    p.add_argument("--gui", action="store_true", help="PyBullet GUI window (needs a display)")
+    p.add_argument("--keyboard", action="store_true", help="steer the leader from this terminal")
+
+
+def main(ns: argparse.Namespace) -> int:
+    logging.basicConfig(
+        level=logging.INFO, format="%(asctime)s launcher %(levelname)s: %(message)s"
+    )
+    try:
+        scenario = load(ns.scenario)
+    except ScenarioError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    duration = scenario.run.duration_s if ns.duration is None else ns.duration
+    if not duration > 0:
+        print(f"error: --duration must be > 0, got {duration}", file=sys.stderr)
+        return 2
+    stamp = dt.datetime.now().strftime("%Y%m%d-%H%M%S")
+    run_dir = ns.run_dir or Path("runs") / f"{stamp}-{scenario.name}"
+    launch = Launch(
+        scenario_path=ns.scenario,
+        scenario=scenario,
+        run_dir=run_dir,
+        run_id=f"{scenario.name}-{stamp}-{uuid.uuid4().hex[:6]}",
+        clock=ns.clock or scenario.run.clock,
+        duration_s=duration,
+        gui=ns.gui,
+        keyboard=ns.keyboard,
+        viewer_port=ns.viewer_port if ns.viewer else None,
+    )
+    return launch.run()

@@ -1,0 +1,316 @@
+"""`conga report RUN_DIR`: metrics and plots of a run, from its Rerun recording.
+
+Errors are ground truth (mocap_sim's ``robots/<id>/truth/*``) against the references the coordinator
+sent (``robots/<id>/reference/*``) at the same simulation stamps, after a convergence window. Gaps come
+from the coordinator's measured arc-length positions; separations from ground truth. Writes
+``RUN_DIR/metrics.json`` (schema 1) and PNG plots like the paper's figures.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from conga.metrics import align, percentile, rms, settle_time, tracking_errors
+from conga.scenario import Scenario, load
+from conga.telemetry import RecordingData, read_recording
+
+log = logging.getLogger(__name__)
+
+SCHEMA = 1
+CONVERGENCE_S = 2.0
+SETTLE_HOLD_S = 1.0
+# Settle tolerances per robot kind (a walking body sways: the quadruped issue sets 5 cm / 0.1 rad).
+SETTLE_TOL: dict[str, tuple[float, float]] = {"turtlebot3": (0.02, 0.05), "laikago": (0.05, 0.1)}
+NS = 1e-9
+
+
+class ReportError(RuntimeError):
+    """The run directory lacks what a report needs."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class RobotSeries:
+    t_s: np.ndarray
+    truth: np.ndarray  # (N, 3) x, y, theta
+    ref: np.ndarray  # (N, 3)
+    pos_err: np.ndarray
+    head_err: np.ndarray
+    cross: np.ndarray
+
+
+def _xyt(rec: RecordingData, prefix: str) -> tuple[np.ndarray, np.ndarray]:
+    series = [rec.series(f"{prefix}/{c}") for c in ("x", "y", "theta")]
+    t = series[0][0]
+    for tc, _ in series[1:]:
+        if len(tc) != len(t) or not np.array_equal(tc, t):
+            raise ReportError(f"{prefix}: x, y, theta are not logged at the same stamps")
+    return t, np.column_stack([v for _, v in series])
+
+
+def robot_series(rec: RecordingData, robot_id: str) -> RobotSeries | None:
+    entities = set(rec.series_entities())
+    if (
+        f"robots/{robot_id}/truth/x" not in entities
+        or f"robots/{robot_id}/reference/x" not in entities
+    ):
+        return None
+    t_truth, truth = _xyt(rec, f"robots/{robot_id}/truth")
+    t_ref, ref = _xyt(rec, f"robots/{robot_id}/reference")
+    ia, ib = align(t_truth, t_ref)
+    truth, ref = truth[ia], ref[ib]
+    pos, head, cross = tracking_errors(truth, ref)
+    return RobotSeries(
+        t_s=t_truth[ia] * NS, truth=truth, ref=ref, pos_err=pos, head_err=head, cross=cross
+    )
+
+
+def _events(rec: RecordingData, category: str) -> list[tuple[float, str]]:
+    return [(t * NS, text) for t, ent, text in rec.text_events() if ent == f"events/{category}"]
+
+
+def steering_events(rec: RecordingData) -> list[tuple[float, str, float]]:
+    """(t_s, kind, value) of teleop commands as the coordinator applied them."""
+    out = []
+    for t, text in _events(rec, "teleop"):
+        parts = text.split()
+        if not parts or parts[0] not in ("turn", "speed", "stop", "resume", "estop", "release"):
+            continue
+        try:
+            value = float(parts[1]) if len(parts) > 1 else 0.0
+        except ValueError:
+            value = 0.0
+        out.append((t, parts[0], value))
+    return out
+
+
+def final_roles(rec: RecordingData, scenario: Scenario) -> dict[str, str]:
+    roles = {rid: ("leader" if i == 0 else "follower") for i, rid in enumerate(scenario.robot_ids)}
+    for _, text in _events(rec, "roster"):
+        try:
+            roster = json.loads(text)
+        except json.JSONDecodeError:
+            continue
+        states = roster.get("states", {}) if isinstance(roster, dict) else {}
+        for rid, state in states.items():
+            if rid in roles:
+                roles[rid] = {"leader": "leader", "lost": "lost"}.get(state, "follower")
+    return roles
+
+
+def compute_metrics(rec: RecordingData, scenario: Scenario, clock: str) -> dict[str, Any]:
+    ids = scenario.robot_ids
+    series = {rid: robot_series(rec, rid) for rid in ids}
+    missing = [rid for rid, s in series.items() if s is None]
+    if len(missing) == len(ids):
+        raise ReportError("the recording has no truth/reference series for any robot")
+    roles = final_roles(rec, scenario)
+    kinds = {r.robot_id: r.kind for r in scenario.robots}
+    robots: dict[str, Any] = {}
+    for rid in ids:
+        s = series[rid]
+        entry: dict[str, Any] = {"kind": kinds[rid], "final_role": roles[rid]}
+        if s is not None:
+            m = s.t_s >= CONVERGENCE_S
+            entry.update(
+                pos_err_rms_m=rms(s.pos_err[m]),
+                pos_err_max_m=float(np.max(s.pos_err[m], initial=0.0)),
+                heading_err_rms_rad=rms(s.head_err[m]),
+                cross_track_max_m=float(np.max(np.abs(s.cross[m]), initial=0.0)),
+            )
+        robots[rid] = entry
+
+    gaps = [
+        rec.series(f"spacing/{rid}") for rid in ids[1:] if f"spacing/{rid}" in rec.series_entities()
+    ]
+    gap_err = (
+        np.concatenate([v[t * NS >= CONVERGENCE_S] - scenario.fleet.spacing_m for t, v in gaps])
+        if gaps
+        else np.zeros(0)
+    )
+
+    events = steering_events(rec)
+    present = [s for s in series.values() if s is not None]
+    t_all = present[0].t_s
+    steering = []
+    for k, (t_ev, kind, value) in enumerate(events):
+        t_next = events[k + 1][0] if k + 1 < len(events) else None
+        settle = _settle(series, kinds, t_all, t_ev, t_next)
+        steering.append({"t_s": t_ev, "kind": kind, "value": value, "settle_s": settle})
+
+    latency = (
+        rec.series("latency/pose_to_cmd_ms")[1]
+        if "latency/pose_to_cmd_ms" in rec.series_entities()
+        else np.zeros(0)
+    )
+    misses = (
+        rec.series("meta/deadline_misses")[1]
+        if "meta/deadline_misses" in rec.series_entities()
+        else np.zeros(0)
+    )
+    duration = float(t_all[-1]) if len(t_all) else 0.0
+    return {
+        "schema": SCHEMA,
+        "scenario": scenario.name,
+        "clock": clock,
+        "sim_duration_s": duration,
+        "robots": robots,
+        "spacing": {
+            "target_m": scenario.fleet.spacing_m,
+            "gap_err_rms_m": rms(gap_err) if len(gap_err) else None,
+            "gap_err_min_m": float(gap_err.min()) if len(gap_err) else None,
+            "gap_err_max_m": float(gap_err.max()) if len(gap_err) else None,
+        },
+        "min_separation_m": _min_separation(series, ids),
+        "steering_events": steering,
+        "faults": [],
+        "latency_ms": {
+            "pose_to_cmd_p50": percentile(latency, 50),
+            "pose_to_cmd_p99": percentile(latency, 99),
+        },
+        "deadline_misses": int(misses[-1]) if len(misses) else 0,
+        "missing_robots": missing,
+    }
+
+
+def _settle(
+    series: dict[str, RobotSeries | None],
+    kinds: dict[str, str],
+    t_all: np.ndarray,
+    t_event: float,
+    t_next: float | None,
+) -> float | None:
+    ok = np.ones(len(t_all), dtype=bool)
+    for rid, s in series.items():
+        if s is None:
+            continue
+        tol_m, tol_rad = SETTLE_TOL.get(kinds[rid], SETTLE_TOL["turtlebot3"])
+        good = (s.pos_err <= tol_m) & (s.head_err <= tol_rad)
+        idx = np.searchsorted(s.t_s, t_all).clip(0, len(s.t_s) - 1)
+        ok &= good[idx]
+    return settle_time(t_all, ok, t_event, hold_s=SETTLE_HOLD_S, t_next_event_s=t_next)
+
+
+def _min_separation(series: dict[str, RobotSeries | None], ids: tuple[str, ...]) -> float | None:
+    best = math.inf
+    present = [(rid, series[rid]) for rid in ids if series[rid] is not None]
+    for i in range(len(present)):
+        for j in range(i + 1, len(present)):
+            a, b = present[i][1], present[j][1]
+            assert a is not None and b is not None
+            ia, ib = align(
+                (a.t_s * 1e9).round().astype(np.int64), (b.t_s * 1e9).round().astype(np.int64)
+            )
+            if len(ia):
+                d = np.hypot(a.truth[ia, 0] - b.truth[ib, 0], a.truth[ia, 1] - b.truth[ib, 1])
+                best = min(best, float(d.min()))
+    return None if best == math.inf else best
+
+
+def plot(rec: RecordingData, scenario: Scenario, out_dir: Path) -> list[Path]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    series = {rid: robot_series(rec, rid) for rid in scenario.robot_ids}
+    events = steering_events(rec)
+    written = []
+    fig, (ax_p, ax_h) = plt.subplots(2, 1, figsize=(10, 6), sharex=True)
+    for rid, s in series.items():
+        if s is None:
+            continue
+        ax_p.plot(s.t_s, s.pos_err * 100, label=rid, lw=0.8)
+        ax_h.plot(s.t_s, np.degrees(s.head_err), label=rid, lw=0.8)
+    for t, kind, _ in events:
+        for ax in (ax_p, ax_h):
+            ax.axvline(t, color="k" if kind == "turn" else "tab:gray", ls="--", lw=0.6)
+    ax_p.set_ylabel("position error [cm]")
+    ax_h.set_ylabel("heading error [deg]")
+    ax_h.set_xlabel("simulation time [s] (dashed: steering commands)")
+    ax_p.legend(loc="upper right", ncol=4)
+    ax_p.set_title(f"{scenario.name}: tracking error per robot (ground truth vs reference)")
+    fig.tight_layout()
+    p = out_dir / "errors.png"
+    fig.savefig(p, dpi=110)
+    plt.close(fig)
+    written.append(p)
+
+    fig, ax = plt.subplots(figsize=(8, 8))
+    for rid, s in series.items():
+        if s is None:
+            continue
+        ax.plot(s.ref[:, 0], s.ref[:, 1], "k-", lw=0.5, alpha=0.4)
+        ax.plot(s.truth[:, 0], s.truth[:, 1], lw=1.0, label=rid)
+        ax.plot(s.truth[-1, 0], s.truth[-1, 1], "o")
+    ax.set_aspect("equal")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.legend()
+    ax.set_title(f"{scenario.name}: XY (thin black: references)")
+    fig.tight_layout()
+    p = out_dir / "xy.png"
+    fig.savefig(p, dpi=110)
+    plt.close(fig)
+    written.append(p)
+    return written
+
+
+def report(run_dir: Path, *, clock: str | None = None) -> dict[str, Any]:
+    rrd = run_dir / "recording.rrd"
+    scenario_file = run_dir / "scenario.toml"
+    if not rrd.exists():
+        raise ReportError(f"{rrd} not found (run `conga launch` first, or merge the .rrd files)")
+    if not scenario_file.exists():
+        raise ReportError(f"{scenario_file} not found (conga launch copies the scenario there)")
+    scenario = load(scenario_file)
+    meta_file = run_dir / "run.json"
+    meta = json.loads(meta_file.read_text()) if meta_file.exists() else {}
+    rec = read_recording(rrd)
+    metrics = compute_metrics(rec, scenario, clock or meta.get("clock", scenario.run.clock))
+    if "faults" in meta:
+        metrics["faults"] = meta["faults"]
+    (run_dir / "metrics.json").write_text(json.dumps(metrics, indent=2, allow_nan=False))
+    plot(rec, scenario, run_dir)
+    return metrics
+
+
+def format_table(metrics: dict[str, Any]) -> str:
+    def f(v: Any, scale: float = 1.0, digits: int = 3) -> str:
+        return "-" if v is None else f"{v * scale:.{digits}f}"
+
+    lines = [
+        f"scenario {metrics['scenario']}  clock {metrics['clock']}  "
+        f"sim {metrics['sim_duration_s']:.1f} s",
+        f"{'robot':<8} {'kind':<11} {'role':<9} {'pos rms cm':>10} {'pos max cm':>10} "
+        f"{'head rms deg':>12} {'xtrack max cm':>13}",
+    ]
+    for rid, r in metrics["robots"].items():
+        lines.append(
+            f"{rid:<8} {r['kind']:<11} {r['final_role']:<9} {f(r.get('pos_err_rms_m'), 100, 2):>10} "
+            f"{f(r.get('pos_err_max_m'), 100, 2):>10} "
+            f"{f(r.get('heading_err_rms_rad'), 180 / math.pi, 2):>12} "
+            f"{f(r.get('cross_track_max_m'), 100, 2):>13}"
+        )
+    sp = metrics["spacing"]
+    lines.append(
+        f"gap error (target {sp['target_m']} m): rms {f(sp['gap_err_rms_m'], 100, 2)} cm, "
+        f"min {f(sp['gap_err_min_m'], 100, 2)} cm, max {f(sp['gap_err_max_m'], 100, 2)} cm; "
+        f"min separation {f(metrics['min_separation_m'], 1, 3)} m"
+    )
+    settles = [
+        f"{e['kind']}@{e['t_s']:.1f}s:{f(e['settle_s'], 1, 2)}" for e in metrics["steering_events"]
+    ]
+    lines.append("settle [s]: " + (", ".join(settles) or "no steering events"))
+    lat = metrics["latency_ms"]
+    lines.append(
+        f"pose->cmd latency p50 {f(lat['pose_to_cmd_p50'], 1, 2)} ms, "
+        f"p99 {f(lat['pose_to_cmd_p99'], 1, 2)} ms; deadline misses {metrics['deadline_misses']}"
+    )
+    return "\n".join(lines)
