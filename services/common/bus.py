@@ -202,3 +202,16 @@ def decoding_callback(
         deliver(msg)
 
     return callback
+
+
+def in_link_order(
+    callback: Callable[[zenoh.Sample], None],
+) -> zenoh.handlers.Callback[zenoh.Sample]:
+    """A handler that runs ``callback`` on zenoh's receiving thread, in the order the link delivered.
+
+    zenoh-python's default for a plain function is one Python thread per subscriber, so samples
+    of *different* subscribers (a tick's poses on one, its ``Tick`` on another) reach the callbacks
+    in any order. Declare every subscriber whose relative order matters with this handler; the
+    callback must only decode and hand over (it runs on the network thread).
+    """
+    return zenoh.handlers.Callback(callback, indirect=False)

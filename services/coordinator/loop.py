@@ -1,0 +1,170 @@
+"""The coordinator process: :class:`~services.coordinator.core.CoordinatorCore` wired to Zenoh.
+
+Callbacks only decode and hand messages to the :class:`Mailbox`: poses and ticks share one FIFO,
+filled on zenoh's receiving thread (:func:`~services.common.bus.in_link_order`), so the loop sees
+them in the order mocap_sim published them (a tick's poses before its ``Tick``); teleop commands
+have their own FIFO. Every put and every telemetry call happens in
+``step`` on the loop thread.
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Any
+
+import zenoh
+
+from conga import keys
+from conga.messages import Message, PathMessage, Pose, Roster, TeleopCommand, Tick
+from conga.telemetry import Telemetry
+from services.common.bus import Mailbox, RateLimitedLog, decoding_callback, in_link_order
+from services.common.runner import ServiceArgs
+from services.coordinator.core import CoordinatorCore, TickOutput
+
+log = logging.getLogger(__name__)
+
+_INBOX = "inbox"
+_TELEOP = "teleop"
+# Deep enough for seconds of a stalled loop; a teleop command must never be pushed out.
+_FIFO_DEPTH = 65536
+
+
+class CoordinatorLoop:
+    """The Service (start / step / close) of the coordinator."""
+
+    def __init__(
+        self, *, core: CoordinatorCore, session: zenoh.Session, telemetry: Telemetry, fleet: str
+    ) -> None:
+        self.core = core
+        self._session = session
+        self._telemetry = telemetry
+        self._fleet = keys.check_id(fleet, "fleet id")
+        self._mailbox = Mailbox(fifo_depth=_FIFO_DEPTH)
+        self._problems = RateLimitedLog(log)
+        self._version = 0
+        self._declared: list[Any] = []
+        self._reference_pubs: dict[str, zenoh.Publisher] = {}
+        self._path_pub: zenoh.Publisher | None = None
+        self._roster_pub: zenoh.Publisher | None = None
+        self._token: zenoh.LivelinessToken | None = None
+        self._ticks = 0
+
+    @property
+    def ticks_processed(self) -> int:
+        return self._ticks
+
+    def problem_counts(self) -> dict[str, int]:
+        """Everything dropped so far: bad bytes (decode) and the core's reasons."""
+        return {**self._problems.counts, **self.core.dropped}
+
+    # --- Service ---------------------------------------------------------------------------------
+
+    def start(self) -> None:
+        s, f = self._session, self._fleet
+        for rid in self.core.cfg.robot_ids:
+            self._reference_pubs[rid] = s.declare_publisher(keys.reference(f, rid), express=True)
+        self._path_pub = s.declare_publisher(keys.path(f))
+        self._roster_pub = s.declare_publisher(keys.roster(f))
+        inbox, problems = self._push_inbox, self._problems
+        self._declared += [
+            s.declare_subscriber(
+                keys.all_poses(f), in_link_order(decoding_callback(Pose, inbox, problems))
+            ),
+            s.declare_subscriber(
+                keys.tick(f), in_link_order(decoding_callback(Tick, inbox, problems))
+            ),
+            s.declare_subscriber(
+                keys.teleop(f), decoding_callback(TeleopCommand, self._push_teleop, problems)
+            ),
+        ]
+        self._telemetry.set_time(0)
+        self._publish_path(self.core.path_message(), changed=True)
+        self._publish_roster(self.core.roster_message())
+        self._token = s.liveliness().declare_token(keys.coordinator_alive(f))
+        log.info(
+            "coordinator up: fleet %s, line %s, path s %.2f..%.2f m",
+            f,
+            " ".join(self.core.order),
+            self.core.path.s_start_m,
+            self.core.path.s_end_m,
+        )
+
+    def step(self, timeout_s: float) -> bool:
+        self._version = self._mailbox.wait(self._version, timeout_s)
+        for cmd in self._mailbox.drain(_TELEOP):
+            log.info("teleop %s %s queued for t=%.3f s", cmd.kind, cmd.value, cmd.stamp_ns * 1e-9)
+            self.core.on_teleop(cmd)
+        for msg in self._mailbox.drain(_INBOX):
+            if isinstance(msg, Tick):
+                out = self.core.on_tick(msg)
+                if out is None:
+                    self._problems.warning("old_tick", "ignored tick %d (not newer)", msg.tick)
+                else:
+                    self._publish(out)
+            elif not self.core.on_pose(msg):
+                self._problems.warning("pose", "dropped a pose of robot %r", msg.robot_id)
+        return True
+
+    def close(self) -> None:
+        """Withdraw the liveliness token first, so agents and mocap_sim notice at once."""
+        if self._token is not None:
+            self._token.undeclare()
+            self._token = None
+        for sub in self._declared:
+            sub.undeclare()
+        self._declared.clear()
+        for pub in (*self._reference_pubs.values(), self._path_pub, self._roster_pub):
+            if pub is not None:
+                pub.undeclare()
+        self._reference_pubs.clear()
+        self._path_pub = self._roster_pub = None
+        log.info(
+            "coordinator closed after %d ticks; dropped %s", self._ticks, self.problem_counts()
+        )
+
+    # --- callbacks (zenoh threads: hand over, never block) ----------------------------------------
+
+    def _push_inbox(self, msg: Message) -> None:
+        self._mailbox.push(_INBOX, msg)
+
+    def _push_teleop(self, msg: TeleopCommand) -> None:
+        self._mailbox.push(_TELEOP, msg)
+
+    # --- loop thread --------------------------------------------------------------------------------
+
+    def _publish(self, out: TickOutput) -> None:
+        self._ticks += 1
+        for ref in out.references:
+            self._reference_pubs[ref.robot_id].put(ref.encode())
+        tm = self._telemetry
+        tm.set_time(out.stamp_ns)
+        if out.path is not None:
+            self._publish_path(out.path, changed=out.path_changed)
+        if out.roster is not None:
+            self._publish_roster(out.roster)
+        for ref in out.references:
+            tm.log_reference(ref.robot_id, ref.x_m, ref.y_m, ref.theta_rad, ref.s_m)
+        for rid, s_m in out.s_measured_m.items():
+            tm.log_scalar(f"robots/{rid}/s_measured", s_m)
+        for rid, gap_m in out.gaps_m.items():
+            tm.log_gap(rid, gap_m)
+        tm.log_scalar("teleop/v_cmd", out.v_cmd_mps)
+        for event in out.events:
+            tm.log_event(event.category, event.text)
+            log.info("t=%.3f s %s: %s", out.stamp_ns * 1e-9, event.category, event.text)
+
+    def _publish_path(self, msg: PathMessage, *, changed: bool) -> None:
+        if self._path_pub is not None:
+            self._path_pub.put(msg.encode())
+        if changed:
+            self._telemetry.log_path(msg.samples_xy)
+
+    def _publish_roster(self, msg: Roster) -> None:
+        if self._roster_pub is not None:
+            self._roster_pub.put(msg.encode())
+
+
+def build(args: ServiceArgs, session: zenoh.Session, telemetry: Telemetry) -> CoordinatorLoop:
+    """The factory :func:`services.common.runner.run_service` calls."""
+    core = CoordinatorCore.from_scenario(args.scenario)
+    return CoordinatorLoop(core=core, session=session, telemetry=telemetry, fleet=args.fleet)

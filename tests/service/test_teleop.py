@@ -1,0 +1,327 @@
+"""teleop: script timing, key mapping, the terminal reader (pty), and the loop over Zenoh."""
+
+from __future__ import annotations
+
+import os
+import pty
+import signal
+import subprocess
+import sys
+import termios
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import zenoh
+
+from conga import keys
+from conga.messages import TeleopCommand, TeleopKind, Tick
+from conga.scenario import TeleopStep, load
+from conga.telemetry import Telemetry, read_recording
+from services.common.bus import BusConfig, endpoint, free_ports, open_session
+from services.teleop.app import TeleopLoop
+from services.teleop.keyboard import (
+    KeyAction,
+    KeyBindings,
+    KeyboardError,
+    KeyboardReader,
+    KeyboardSource,
+    key_to_action,
+    split_keys,
+)
+from services.teleop.script import Planned, ScriptPlayer, ScriptSource, schedule
+
+REPO = Path(__file__).resolve().parents[2]
+SCENARIO = REPO / "deploy" / "scenarios" / "tb3_conga.toml"
+DT_NS = round(1e9 / 120)
+S = 1_000_000_000
+
+
+# --- script timing -------------------------------------------------------------------------------
+
+
+def play(player: ScriptPlayer, stamps_ns: list[int]) -> list[tuple[int, Planned]]:
+    """(tick stamp it was handed out at, command) for a sequence of tick stamps."""
+    return [(now, cmd) for now in stamps_ns for cmd in player.due(now)]
+
+
+def test_script_commands_come_half_a_second_early_stamped_with_their_due_time() -> None:
+    script = load(SCENARIO).teleop
+    sent = play(ScriptPlayer(script), [k * DT_NS for k in range(40 * 120)])
+    assert [cmd.stamp_ns for _, cmd in sent] == [round(st.t_s * S) for st in script]
+    assert [(cmd.kind, cmd.value) for _, cmd in sent] == [(st.kind, st.value) for st in script]
+    for now, cmd in sent:
+        # the first 120 Hz tick at or after due - 0.5 s
+        publish_ns = cmd.stamp_ns - S // 2
+        assert publish_ns <= now < publish_ns + DT_NS
+    # e.g. the turn due at 6 s goes out at tick 661, the first at or after 5.5 s
+    assert sent[0] == (661 * DT_NS, Planned(kind=TeleopKind.TURN, value=0.3, stamp_ns=6 * S))
+
+
+def test_script_none_lost_in_order_on_a_ragged_clock() -> None:
+    """Early steps (due before 0.5 s), ties, and a realtime clock that skips ticks."""
+    steps = [
+        TeleopStep(t_s=0.2, kind="speed", value=0.1),
+        TeleopStep(t_s=1.0, kind="turn", value=0.3),
+        TeleopStep(t_s=1.0, kind="turn", value=-0.1),
+        TeleopStep(t_s=1.01, kind="estop"),
+        TeleopStep(t_s=3.0, kind="release"),
+    ]
+    rng = np.random.default_rng(1)
+    stamps = np.cumsum(rng.integers(1, 40, size=200)) * DT_NS  # 1..39 ticks at a time
+    player = ScriptPlayer(steps)
+    sent = play(player, [int(t) for t in stamps])
+    assert player.done and player.remaining == 0
+    assert [(c.kind, c.value, c.stamp_ns) for _, c in sent] == [
+        (TeleopKind.SPEED, 0.1, round(0.2 * S)),
+        (TeleopKind.TURN, 0.3, S),
+        (TeleopKind.TURN, -0.1, S),
+        (TeleopKind.ESTOP, 0.0, round(1.01 * S)),
+        (TeleopKind.RELEASE, 0.0, 3 * S),
+    ]
+    for now, cmd in sent:
+        assert now >= max(0, cmd.stamp_ns - S // 2)  # never early
+    assert [p.publish_ns for p in schedule(steps)] == [
+        0,
+        S // 2,
+        S // 2,
+        round(0.51 * S),
+        5 * S // 2,
+    ]
+
+
+# --- keys ----------------------------------------------------------------------------------------
+
+B = KeyBindings()
+
+
+@pytest.mark.parametrize(
+    ("key", "speed", "action"),
+    [
+        ("left", 0.18, KeyAction(kind=TeleopKind.TURN, value=0.2)),
+        ("a", 0.18, KeyAction(kind=TeleopKind.TURN, value=0.2)),
+        ("right", 0.18, KeyAction(kind=TeleopKind.TURN, value=-0.2)),
+        ("D", 0.18, KeyAction(kind=TeleopKind.TURN, value=-0.2)),
+        ("up", 0.18, KeyAction(kind=TeleopKind.SPEED, value=0.2)),
+        ("w", 0.21, KeyAction(kind=TeleopKind.SPEED, value=0.22)),  # clamped to 0.22
+        ("w", 0.22, KeyAction(kind=TeleopKind.SPEED, value=0.22)),
+        ("down", 0.18, KeyAction(kind=TeleopKind.SPEED, value=0.16)),
+        ("s", 0.01, KeyAction(kind=TeleopKind.SPEED, value=0.0)),  # clamped to 0
+        (" ", 0.18, KeyAction(kind=TeleopKind.STOP)),
+        ("r", 0.18, KeyAction(kind=TeleopKind.RESUME)),
+        ("e", 0.18, KeyAction(kind=TeleopKind.ESTOP)),
+        ("E", 0.18, KeyAction(kind=TeleopKind.ESTOP)),
+        ("x", 0.18, KeyAction(kind=TeleopKind.RELEASE)),
+        ("q", 0.18, None),
+        ("\n", 0.18, None),
+    ],
+)
+def test_key_mapping(key: str, speed: float, action: KeyAction | None) -> None:
+    assert key_to_action(key, speed, B) == action
+
+
+def test_key_steps_follow_the_bindings() -> None:
+    b = KeyBindings(turn_step_rad=0.5, speed_step_mps=0.05)
+    assert key_to_action("a", 0.1, b) == KeyAction(kind=TeleopKind.TURN, value=0.5)
+    assert key_to_action("w", 0.1, b) == KeyAction(kind=TeleopKind.SPEED, value=0.15)
+    with pytest.raises(KeyboardError, match="turn_step_rad"):
+        KeyBindings(turn_step_rad=0.0)
+
+
+def test_split_keys() -> None:
+    assert split_keys("\x1b[Aw \x1b[D\x1bOCx") == (["up", "w", " ", "left", "right", "x"], "")
+    assert split_keys("a\x1b[") == (["a"], "\x1b[")  # the rest of the arrow is still coming
+    assert split_keys("a\x1b") == (["a"], "\x1b")
+    assert split_keys("\x1b[5~e\x1b[1;5Cx") == (["e", "x"], "")  # unbound sequences skipped
+    assert split_keys("\x1b[1;") == ([], "\x1b[1;")
+
+
+# --- the terminal --------------------------------------------------------------------------------
+
+
+@pytest.fixture
+def terminal() -> Iterator[tuple[int, int]]:
+    master, slave = pty.openpty()
+    try:
+        yield master, slave
+    finally:
+        os.close(master)
+        os.close(slave)
+
+
+def lflag(fd: int) -> int:
+    return int(termios.tcgetattr(fd)[3])
+
+
+def test_reader_reads_keys_and_restores_the_terminal(terminal: tuple[int, int]) -> None:
+    master, slave = terminal
+    before = termios.tcgetattr(slave)
+    assert lflag(slave) & termios.ECHO and lflag(slave) & termios.ICANON
+    reader = KeyboardReader(slave)
+    reader.open()
+    assert not lflag(slave) & (termios.ECHO | termios.ICANON)
+    os.write(master, b"w\x1b[")
+    assert reader.read_keys(2.0) == ["w"]
+    os.write(master, b"De")  # the arrow's last byte arrives in a later read
+    assert reader.read_keys(2.0) == ["left", "e"]
+    assert reader.read_keys(0.01) == []
+    reader.close()
+    assert termios.tcgetattr(slave) == before
+    reader.close()  # twice is fine
+    assert termios.tcgetattr(slave) == before
+
+
+def test_reader_restores_the_terminal_on_an_exception(terminal: tuple[int, int]) -> None:
+    _, slave = terminal
+    before = termios.tcgetattr(slave)
+    with pytest.raises(RuntimeError, match="boom"), KeyboardReader(slave):
+        assert termios.tcgetattr(slave) != before
+        raise RuntimeError("boom")
+    assert termios.tcgetattr(slave) == before
+
+
+def test_quit_key_ends_the_keyboard_source(terminal: tuple[int, int]) -> None:
+    master, slave = terminal
+    source = KeyboardSource(KeyboardReader(slave), KeyBindings(), speed_mps=0.18)
+    source.start()
+    try:
+        os.write(master, b"wwqa")
+        planned = source.poll(now_ns=7 * DT_NS, timeout_s=2.0)
+    finally:
+        source.close()
+    assert [(p.kind, p.value, p.stamp_ns) for p in planned] == [
+        (TeleopKind.SPEED, 0.2, 7 * DT_NS),  # stamped with the latest tick: applies at once
+        (TeleopKind.SPEED, 0.22, 7 * DT_NS),
+    ]
+    assert source.finished and source.speed_mps == 0.22  # "a" after "q" was not sent
+
+
+def test_reader_needs_a_terminal() -> None:
+    read_end, write_end = os.pipe()
+    try:
+        with pytest.raises(KeyboardError, match="not a tty"):
+            KeyboardReader(read_end)
+    finally:
+        os.close(read_end)
+        os.close(write_end)
+
+
+# --- over Zenoh ----------------------------------------------------------------------------------
+
+
+def collect(session: zenoh.Session, fleet: str) -> tuple[list[TeleopCommand], Any]:
+    got: list[TeleopCommand] = []
+    sub = session.declare_subscriber(
+        keys.teleop(fleet), lambda s: got.append(TeleopCommand.decode(s.payload.to_bytes()))
+    )
+    return got, sub
+
+
+def wait_for(
+    cond: Callable[[], bool], timeout_s: float = 10.0, step: Callable[[], object] | None = None
+) -> None:
+    """Poll ``cond``, running ``step`` (e.g. the loop under test) or sleeping in between."""
+    deadline = time.monotonic() + timeout_s
+    while not cond():
+        assert time.monotonic() < deadline, "timed out"
+        if step is None:
+            time.sleep(0.01)
+        else:
+            step()
+
+
+def test_script_loop_follows_ticks_and_stops_on_close(tmp_path: Path) -> None:
+    steps = [
+        TeleopStep(t_s=0.2, kind="speed", value=0.1),
+        TeleopStep(t_s=1.0, kind="turn", value=0.3),
+        TeleopStep(t_s=1.5, kind="stop"),
+    ]
+    plan = schedule(steps)
+    port = free_ports(1)[0]
+    fleet = f"t{port}"
+    with (
+        open_session(BusConfig(listen=(endpoint(port),))) as bus,
+        open_session(BusConfig(connect=(endpoint(port),))) as teleop_session,
+    ):
+        got, sub = collect(bus, fleet)
+        telemetry = Telemetry(run_id="test", process="teleop", rrd_path=tmp_path / "t.rrd")
+        loop = TeleopLoop(
+            session=teleop_session,
+            fleet=fleet,
+            telemetry=telemetry,
+            source=ScriptSource(ScriptPlayer(steps)),
+        )
+        loop.start()
+        try:
+            tick_pub = bus.declare_publisher(keys.tick(fleet))
+            wait_for(lambda: tick_pub.matching_status.matching)
+            for k in range(round(1.2 * 120)):
+                stamp = k * DT_NS
+                tick_pub.put(Tick(seq=k, stamp_ns=stamp, tick=k, dt_ns=DT_NS).encode())
+                wait_for(lambda s=stamp: loop.now_ns() == s, step=lambda: loop.step(0.01))
+                expected = sum(p.publish_ns <= stamp for p in plan)
+                # (the first command waits in the loop until its publisher matches our subscriber)
+                wait_for(lambda n=expected: len(got) >= n, step=lambda: loop.step(0.01))
+                assert len(got) == expected, f"tick {k}: {len(got)} sent, {expected} due"
+        finally:
+            loop.close()
+        wait_for(lambda: len(got) == 4)
+        telemetry.close()
+        sub.undeclare()
+    assert [(c.kind, c.value, c.stamp_ns, c.source) for c in got] == [
+        (TeleopKind.SPEED, 0.1, round(0.2 * S), "script"),
+        (TeleopKind.TURN, 0.3, S, "script"),
+        (TeleopKind.STOP, 0.0, round(1.5 * S), "script"),
+        (TeleopKind.STOP, 0.0, 143 * DT_NS, "script"),  # close(): stop now
+    ]
+    assert [c.seq for c in got] == [0, 1, 2, 3]
+    events = [text for _, entity, text in read_recording(tmp_path / "t.rrd").text_events()]
+    assert sum(text.startswith("sent ") for text in events) == 4
+
+
+def test_keyboard_process_restores_the_terminal_on_sigterm(tmp_path: Path) -> None:
+    """The real conga-teleop --keyboard on a pty: a key goes out; SIGTERM restores and stops."""
+    hub, own = free_ports(2)
+    fleet = f"t{hub}"
+    master, slave = pty.openpty()
+    before = termios.tcgetattr(slave)
+    with open_session(BusConfig(listen=(endpoint(hub),))) as bus:
+        got, sub = collect(bus, fleet)
+        cmd = [sys.executable, "-m", "services.teleop", str(SCENARIO), "--keyboard"]
+        cmd += ["--fleet", fleet, "--listen", endpoint(own), "--connect", endpoint(hub)]
+        cmd += ["--no-rrd", "--run-dir", str(tmp_path), "--turn-step-rad", "0.25"]
+        env = {**os.environ, "RERUN_ANALYTICS": "0", "RERUN_TELEMETRY_ENABLED": "false"}
+        stderr = (tmp_path / "teleop.err").open("wb")
+        proc = subprocess.Popen(cmd, stdin=slave, stdout=stderr, stderr=stderr, cwd=REPO, env=env)
+        try:
+            # cbreak mode on: the loop runs; then wait for its publisher to reach us
+            wait_for(lambda: not lflag(slave) & termios.ECHO or proc.poll() is not None, 20.0)
+            assert proc.poll() is None, (tmp_path / "teleop.err").read_text()
+            deadline = time.monotonic() + 10.0
+            while not got:  # a key pressed before the link is up is lost: press again
+                assert time.monotonic() < deadline, (tmp_path / "teleop.err").read_text()
+                os.write(master, b"a")
+                time.sleep(0.2)
+            assert (got[0].kind, got[0].value, got[0].source) == (TeleopKind.TURN, 0.25, "keyboard")
+            os.write(master, b"e")
+            wait_for(lambda: got[-1].kind is TeleopKind.ESTOP)
+            proc.send_signal(signal.SIGTERM)
+            assert proc.wait(timeout=15) == 0, (tmp_path / "teleop.err").read_text()
+            assert termios.tcgetattr(slave) == before
+            wait_for(lambda: got[-1].kind is TeleopKind.STOP)
+        finally:
+            if proc.poll() is None:
+                proc.terminate()
+                try:
+                    proc.wait(timeout=5)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+                    proc.wait()
+            stderr.close()
+            sub.undeclare()
+            os.close(master)
+            os.close(slave)
+    assert all(c.stamp_ns == 0 for c in got)  # no ticks: stamped "now" = 0, applied at once
