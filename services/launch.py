@@ -41,6 +41,8 @@ from services.report import ReportError, format_table, report
 log = logging.getLogger("conga.launch")
 
 STOP_GRACE_S = 5.0
+# Agents advertise a short lease so a hung (not killed) agent drops out of the roster quickly.
+AGENT_LEASE_MS = 250
 
 
 @dataclass
@@ -94,6 +96,7 @@ class Launch:
             argv = [sys.executable, "-m", f"services.{module}", *common, "--listen", endpoint(port)]
             if module == "robot_agent":
                 argv += ["--robot", name.removeprefix("robot_agent_")]
+                argv += ["--lease-ms", str(AGENT_LEASE_MS)]
             if name == "mocap_sim" and self.gui:
                 argv.append("--gui")
             if name == "teleop" and self.keyboard:

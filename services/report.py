@@ -249,7 +249,7 @@ def plot(rec: RecordingData, scenario: Scenario, out_dir: Path) -> list[Path]:
         ax.plot(s.ref[:, 0], s.ref[:, 1], "k-", lw=0.5, alpha=0.4)
         ax.plot(s.truth[:, 0], s.truth[:, 1], lw=1.0, label=rid)
         ax.plot(s.truth[-1, 0], s.truth[-1, 1], "o")
-    ax.set_aspect("equal")
+    ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
     ax.legend()
@@ -276,9 +276,21 @@ def report(run_dir: Path, *, clock: str | None = None) -> dict[str, Any]:
     metrics = compute_metrics(rec, scenario, clock or meta.get("clock", scenario.run.clock))
     if "faults" in meta:
         metrics["faults"] = meta["faults"]
+    metrics = _json_safe(metrics)
     (run_dir / "metrics.json").write_text(json.dumps(metrics, indent=2, allow_nan=False))
     plot(rec, scenario, run_dir)
     return metrics
+
+
+def _json_safe(value: Any) -> Any:
+    """NaN/inf (e.g. an RMS over an empty window of a run stopped early) become null."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: _json_safe(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_json_safe(v) for v in value]
+    return value
 
 
 def format_table(metrics: dict[str, Any]) -> str:

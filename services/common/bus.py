@@ -64,10 +64,15 @@ class BusConfig:
     connect: tuple[str, ...] = ()
     config_file: Path | None = None
     allow_non_loopback: bool = False
+    # Transport lease: how long the others keep this process "alive" after it stops answering (a
+    # hung process; a killed one is seen at once when its sockets close). None: the config file's.
+    lease_ms: int | None = None
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
             raise BusError(f"zenoh mode must be one of {MODES}, got {self.mode!r}")
+        if self.lease_ms is not None and not 50 <= self.lease_ms <= 60_000:
+            raise BusError(f"lease_ms must be in 50..60000, got {self.lease_ms}")
         if not self.allow_non_loopback:
             for ep in (*self.listen, *self.connect):
                 if not ep.startswith(f"tcp/{LOOPBACK}:"):
@@ -87,6 +92,8 @@ class BusConfig:
         if self.listen or self.mode != "client":
             config.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
         config.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
+        if self.lease_ms is not None:
+            config.insert_json5("transport/link/tx/lease", str(self.lease_ms))
         return config
 
     @classmethod

@@ -65,6 +65,9 @@ def common_parser(prog: str, description: str) -> argparse.ArgumentParser:
     p.add_argument("--listen", action="append", default=[], help="zenoh endpoint to listen on")
     p.add_argument("--connect", action="append", default=[], help="zenoh endpoint to connect to")
     p.add_argument("--zenoh-config", type=Path, default=None, help="JSON5 config file override")
+    p.add_argument(
+        "--lease-ms", type=int, default=None, help="zenoh transport lease (hung-peer detection)"
+    )
     p.add_argument("--clock", choices=CLOCKS, default=None, help="override [run] clock")
     p.add_argument("--duration", type=float, default=None, help="override [run] duration_s")
     p.add_argument("--viewer-url", default=None, help="also stream to a Rerun viewer at this URL")
@@ -79,7 +82,12 @@ def parse_common(process: str, ns: argparse.Namespace) -> ServiceArgs:
     duration = scenario.run.duration_s if ns.duration is None else ns.duration
     if not duration > 0:
         raise ScenarioError(f"--duration must be > 0, got {duration}")
-    bus = BusConfig(listen=tuple(ns.listen), connect=tuple(ns.connect), config_file=ns.zenoh_config)
+    bus = BusConfig(
+        listen=tuple(ns.listen),
+        connect=tuple(ns.connect),
+        config_file=ns.zenoh_config,
+        lease_ms=ns.lease_ms,
+    )
     return ServiceArgs(
         process=process,
         scenario=scenario,
