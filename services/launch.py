@@ -20,14 +20,17 @@ import shutil
 import signal
 import subprocess
 import sys
+import threading
 import time
 import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import FrameType
-from typing import IO
+from typing import IO, Any
 
-from conga.scenario import CLOCKS, Scenario, ScenarioError, load
+from conga import keys
+from conga.messages import DecodeError, FaultEvent, Tick
+from conga.scenario import CLOCKS, FaultSpec, Scenario, ScenarioError, load
 from conga.telemetry import (
     Telemetry,
     TelemetryError,
@@ -35,6 +38,7 @@ from conga.telemetry import (
     start_viewer_server,
     viewer_url,
 )
+from services import faults as fault_lib
 from services.common.bus import BusConfig, endpoint, free_ports, open_session
 from services.report import ReportError, format_table, report
 
@@ -54,6 +58,9 @@ class Child:
     log_file: IO[bytes] | None = None
     returncode: int | None = None
     stopped_by_us: bool = False
+    killed_by_fault: bool = False
+    hung: bool = False
+    incarnation: int = 0
 
 
 @dataclass
@@ -69,8 +76,14 @@ class Launch:
     viewer_port: int | None = None
     children: list[Child] = field(default_factory=list)
     hub_port: int = 0
+    fleet: str = keys.DEFAULT_FLEET
     _pgid: int | None = None
     _stop_requested: bool = False
+    _sim_ns: int = -1
+    _tick_event: threading.Event = field(default_factory=threading.Event)
+    _fault_records: list[fault_lib.FaultRecord] = field(default_factory=list)
+    _session: Any = None  # the hub's zenoh session, while the run is up
+    _telemetry: Any = None
 
     # --- spawning --------------------------------------------------------------------------
 
@@ -124,6 +137,8 @@ class Launch:
     # --- running ---------------------------------------------------------------------------
 
     def run(self) -> int:
+        for fault in self.scenario.faults:
+            fault_lib.validate(fault)
         self.run_dir.mkdir(parents=True, exist_ok=True)
         shutil.copyfile(self.scenario_path, self.run_dir / "scenario.toml")
         self.plan()
@@ -147,8 +162,11 @@ class Launch:
         crashed: list[str] = []
         try:
             hub = BusConfig(listen=(endpoint(self.hub_port),))
-            with open_session(hub):
-                for child in self.children:
+            with open_session(hub) as session:
+                session.declare_subscriber(keys.tick(self.fleet), self._on_tick)
+                self._session = session
+                self._telemetry = telemetry
+                for child in list(self.children):
                     self.spawn(child)
                 crashed = self._wait()
                 self._stop_all()
@@ -159,10 +177,13 @@ class Launch:
             if viewer is not None:
                 _stop_process(viewer)
         for child in self.children:
+            if child.killed_by_fault:
+                continue
             if child.returncode not in (0, None) and child.name not in crashed:
                 crashed.append(child.name)
-        exit_codes = {c.name: c.returncode for c in self.children}
+        exit_codes = {_label(c): c.returncode for c in self.children}
         meta["exit_codes"] = exit_codes
+        meta["faults"] = [r.to_json() for r in self._fault_records]
         (self.run_dir / "run.json").write_text(json.dumps(meta, indent=2))
         self._merge()
         code = 0
@@ -185,15 +206,32 @@ class Launch:
         log.info("%s: stopping the run", signal.Signals(signum).name)
         self._stop_requested = True
 
+    def _on_tick(self, sample: object) -> None:
+        try:
+            tick = Tick.decode(sample.payload.to_bytes())  # type: ignore[attr-defined]
+        except DecodeError:
+            return
+        self._sim_ns = max(self._sim_ns, tick.stamp_ns)
+        self._tick_event.set()
+
     def _wait(self) -> list[str]:
         """Until mocap_sim ends the scenario, a child fails, or we are asked to stop."""
+        schedule = fault_lib.Schedule(pending=list(self.scenario.faults))
         while not self._stop_requested:
-            for child in self.children:
+            self._tick_event.wait(0.02)
+            self._tick_event.clear()
+            if self._sim_ns >= 0:
+                self._run_faults(schedule, self._sim_ns)
+            for child in list(self.children):
                 assert child.proc is not None
+                if child.returncode is not None:
+                    continue
                 rc = child.proc.poll()
                 if rc is None:
                     continue
                 child.returncode = rc
+                if child.killed_by_fault:
+                    continue
                 if child.name == "mocap_sim" and rc == 0:
                     log.info("scenario finished")
                     return []
@@ -202,8 +240,75 @@ class Launch:
                     return []
                 log.error("%s exited with %s", child.name, rc)
                 return [child.name]
-            time.sleep(0.05)
         return []
+
+    # --- faults ----------------------------------------------------------------------------
+
+    def _run_faults(self, schedule: fault_lib.Schedule, sim_ns: int) -> None:
+        t_s = sim_ns * 1e-9
+        for rid in schedule.due_resumes(t_s):
+            child = self._current(f"robot_agent_{rid}")
+            if child is not None and child.proc is not None and child.hung:
+                child.proc.send_signal(signal.SIGCONT)
+                child.hung = False
+                self._log_fault(sim_ns, "resume_agent", rid, "SIGCONT")
+        for fault in schedule.due(t_s):
+            self._execute(fault, sim_ns, schedule)
+            params = dict(fault.params)
+            self._fault_records.append(
+                fault_lib.FaultRecord(t_s=fault.t_s, kind=fault.kind, robot=fault.robot_id,
+                                      executed_s=t_s, params=params)
+            )  # fmt: skip
+
+    def _execute(self, fault: FaultSpec, sim_ns: int, schedule: fault_lib.Schedule) -> None:
+        kind, rid = fault.kind, fault.robot_id
+        if kind in ("kill_agent", "restart_agent", "hang_agent"):
+            target = self._current(f"robot_agent_{rid}")
+        elif kind in ("kill_coordinator", "restart_coordinator"):
+            target = self._current("coordinator")
+        else:
+            target = None
+        if kind in ("kill_agent", "kill_coordinator", "restart_agent", "restart_coordinator"):
+            if target is not None and target.proc is not None and target.proc.poll() is None:
+                target.killed_by_fault = True
+                if target.hung:
+                    target.proc.send_signal(signal.SIGCONT)
+                target.proc.kill()
+                target.returncode = target.proc.wait()
+            if kind.startswith("restart") and target is not None:
+                again = Child(
+                    name=target.name,
+                    argv=[*target.argv, "--incarnation", str(target.incarnation + 1)],
+                    log_path=target.log_path,
+                    incarnation=target.incarnation + 1,
+                )
+                self.children.append(again)
+                self.spawn(again)
+        elif kind == "hang_agent":
+            if target is not None and target.proc is not None and target.proc.poll() is None:
+                target.proc.send_signal(signal.SIGSTOP)
+                target.hung = True
+                if "for_s" in fault.params:
+                    schedule.resumes.append((fault.t_s + float(fault.params["for_s"]), rid))
+        elif kind == "garbage":
+            key = fault_lib.garbage_key(fault, self.fleet)
+            for payload in fault_lib.garbage_payloads(fault, sim_ns):
+                self._session.put(key, payload)
+        self._log_fault(sim_ns, kind, rid, fault_lib.mocap_detail(fault))
+
+    def _log_fault(self, sim_ns: int, kind: str, robot: str, detail: str) -> None:
+        event = FaultEvent(
+            seq=len(self._fault_records), stamp_ns=sim_ns, kind=kind, robot_id=robot, detail=detail
+        )
+        self._session.put(keys.faults(self.fleet), event.encode())
+        self._telemetry.set_time(sim_ns)
+        self._telemetry.log_event("fault", f"{kind} {robot} {detail}".strip())
+        log.info("fault at %.3f s: %s %s %s", sim_ns * 1e-9, kind, robot, detail)
+
+    def _current(self, name: str) -> Child | None:
+        """The newest incarnation of a child."""
+        found = [c for c in self.children if c.name == name]
+        return found[-1] if found else None
 
     def _stop_all(self) -> None:
         # Teleop and mocap first (stop the inputs), agents last so they send their zero commands.
@@ -211,10 +316,15 @@ class Launch:
         for child in order:
             if child.proc is not None and child.proc.poll() is None:
                 child.stopped_by_us = True
+                if child.hung:
+                    child.proc.send_signal(signal.SIGCONT)
+                    child.hung = False
                 child.proc.send_signal(signal.SIGTERM)
         deadline = time.monotonic() + STOP_GRACE_S
         for child in order:
             assert child.proc is not None
+            if child.returncode is not None and child.killed_by_fault:
+                continue
             try:
                 child.returncode = child.proc.wait(max(0.1, deadline - time.monotonic()))
             except subprocess.TimeoutExpired:
@@ -228,6 +338,10 @@ class Launch:
         parts = sorted(p for p in self.run_dir.glob("*.rrd") if p.name != "recording.rrd")
         if parts:
             merge_recordings(parts, self.run_dir / "recording.rrd")
+
+
+def _label(child: Child) -> str:
+    return child.name if child.incarnation == 0 else f"{child.name}-r{child.incarnation}"
 
 
 def _stop_process(proc: subprocess.Popen[bytes]) -> None:

@@ -104,7 +104,12 @@ def final_roles(rec: RecordingData, scenario: Scenario) -> dict[str, str]:
     return roles
 
 
-def compute_metrics(rec: RecordingData, scenario: Scenario, clock: str) -> dict[str, Any]:
+def compute_metrics(
+    rec: RecordingData,
+    scenario: Scenario,
+    clock: str,
+    faults: list[dict[str, Any]] | None = None,
+) -> dict[str, Any]:
     ids = scenario.robot_ids
     series = {rid: robot_series(rec, rid) for rid in ids}
     missing = [rid for rid, s in series.items() if s is None]
@@ -136,13 +141,13 @@ def compute_metrics(rec: RecordingData, scenario: Scenario, clock: str) -> dict[
     )
 
     events = steering_events(rec)
-    present = [s for s in series.values() if s is not None]
-    t_all = present[0].t_s
+    stamps, ok = _ok_timeline(series, kinds)
     steering = []
     for k, (t_ev, kind, value) in enumerate(events):
         t_next = events[k + 1][0] if k + 1 < len(events) else None
-        settle = _settle(series, kinds, t_all, t_ev, t_next)
+        settle = settle_time(stamps, ok, t_ev, hold_s=SETTLE_HOLD_S, t_next_event_s=t_next)
         steering.append({"t_s": t_ev, "kind": kind, "value": value, "settle_s": settle})
+    live_min, lost_min = separations(rec, ids)
 
     latency = (
         rec.series("latency/pose_to_cmd_ms")[1]
@@ -154,7 +159,7 @@ def compute_metrics(rec: RecordingData, scenario: Scenario, clock: str) -> dict[
         if "meta/deadline_misses" in rec.series_entities()
         else np.zeros(0)
     )
-    duration = float(t_all[-1]) if len(t_all) else 0.0
+    duration = float(stamps[-1]) if len(stamps) else 0.0
     return {
         "schema": SCHEMA,
         "scenario": scenario.name,
@@ -167,9 +172,10 @@ def compute_metrics(rec: RecordingData, scenario: Scenario, clock: str) -> dict[
             "gap_err_min_m": float(gap_err.min()) if len(gap_err) else None,
             "gap_err_max_m": float(gap_err.max()) if len(gap_err) else None,
         },
-        "min_separation_m": _min_separation(series, ids),
+        "min_separation_m": live_min,
+        "min_distance_to_lost_m": lost_min,
         "steering_events": steering,
-        "faults": [],
+        "faults": fault_metrics(rec, faults or [], series, kinds),
         "latency_ms": {
             "pose_to_cmd_p50": percentile(latency, 50),
             "pose_to_cmd_p99": percentile(latency, 99),
@@ -179,38 +185,153 @@ def compute_metrics(rec: RecordingData, scenario: Scenario, clock: str) -> dict[
     }
 
 
-def _settle(
-    series: dict[str, RobotSeries | None],
-    kinds: dict[str, str],
-    t_all: np.ndarray,
-    t_event: float,
-    t_next: float | None,
-) -> float | None:
-    ok = np.ones(len(t_all), dtype=bool)
-    for rid, s in series.items():
-        if s is None:
-            continue
+def _ok_timeline(
+    series: dict[str, RobotSeries | None], kinds: dict[str, str]
+) -> tuple[np.ndarray, np.ndarray]:
+    """Union of all stamps, and whether every robot that has a reference at a stamp is in tolerance.
+
+    A robot constrains only the stamps at which the coordinator sent it a reference, so a lost
+    robot (no more references) does not hold the others' settle time hostage.
+    """
+    present = [(rid, s) for rid, s in series.items() if s is not None]
+    stamps = np.unique(np.concatenate([_ns(s.t_s) for _, s in present]))
+    ok = np.ones(len(stamps), dtype=bool)
+    for rid, s in present:
         tol_m, tol_rad = SETTLE_TOL.get(kinds[rid], SETTLE_TOL["turtlebot3"])
         good = (s.pos_err <= tol_m) & (s.head_err <= tol_rad)
-        idx = np.searchsorted(s.t_s, t_all).clip(0, len(s.t_s) - 1)
-        ok &= good[idx]
-    return settle_time(t_all, ok, t_event, hold_s=SETTLE_HOLD_S, t_next_event_s=t_next)
+        idx = np.searchsorted(stamps, _ns(s.t_s))
+        ok[idx[~good]] = False
+    return stamps * NS, ok
 
 
-def _min_separation(series: dict[str, RobotSeries | None], ids: tuple[str, ...]) -> float | None:
-    best = math.inf
-    present = [(rid, series[rid]) for rid in ids if series[rid] is not None]
-    for i in range(len(present)):
-        for j in range(i + 1, len(present)):
-            a, b = present[i][1], present[j][1]
-            assert a is not None and b is not None
-            ia, ib = align(
-                (a.t_s * 1e9).round().astype(np.int64), (b.t_s * 1e9).round().astype(np.int64)
-            )
-            if len(ia):
-                d = np.hypot(a.truth[ia, 0] - b.truth[ib, 0], a.truth[ia, 1] - b.truth[ib, 1])
-                best = min(best, float(d.min()))
-    return None if best == math.inf else best
+def _ns(t_s: np.ndarray) -> np.ndarray:
+    return np.round(t_s * 1e9).astype(np.int64)
+
+
+def lost_times(rec: RecordingData) -> dict[str, float]:
+    """First time each robot was declared lost (roster events)."""
+    out: dict[str, float] = {}
+    for t, text in _events(rec, "roster"):
+        try:
+            states = json.loads(text).get("states", {})
+        except (json.JSONDecodeError, AttributeError):
+            continue
+        for rid, state in states.items():
+            if state == "lost" and rid not in out:
+                out[rid] = t
+    return out
+
+
+def _lost_intervals(rec: RecordingData) -> dict[str, list[tuple[float, float]]]:
+    """Per robot, the [start, end) intervals during which the roster said it was lost."""
+    spans: dict[str, list[tuple[float, float]]] = {}
+    open_at: dict[str, float] = {}
+    for t, text in _events(rec, "roster"):
+        try:
+            states = json.loads(text).get("states", {})
+        except (json.JSONDecodeError, AttributeError):
+            continue
+        for rid, state in states.items():
+            if state == "lost" and rid not in open_at:
+                open_at[rid] = t
+            elif state != "lost" and rid in open_at:
+                spans.setdefault(rid, []).append((open_at.pop(rid), t))
+    for rid, t in open_at.items():
+        spans.setdefault(rid, []).append((t, math.inf))
+    return spans
+
+
+def _truth_all(
+    rec: RecordingData, ids: tuple[str, ...]
+) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    out = {}
+    for rid in ids:
+        if f"robots/{rid}/truth/x" in rec.series_entities():
+            t, xyt = _xyt(rec, f"robots/{rid}/truth")
+            out[rid] = (t, xyt)
+    return out
+
+
+def _is_lost(spans: list[tuple[float, float]], t_s: np.ndarray) -> np.ndarray:
+    lost = np.zeros(len(t_s), dtype=bool)
+    for a, b in spans:
+        lost |= (t_s >= a) & (t_s < b)
+    return lost
+
+
+def separations(rec: RecordingData, ids: tuple[str, ...]) -> tuple[float | None, float | None]:
+    """(min separation among live robots, min distance from a live robot to a lost one), truth."""
+    truth = _truth_all(rec, ids)
+    spans = _lost_intervals(rec)
+    live_min, lost_min = math.inf, math.inf
+    names = list(truth)
+    for i, a in enumerate(names):
+        for b in names[i + 1 :]:
+            (ta, pa), (tb, pb) = truth[a], truth[b]
+            ia, ib = align(ta, tb)
+            if not len(ia):
+                continue
+            t = ta[ia] * NS
+            d = np.hypot(pa[ia, 0] - pb[ib, 0], pa[ia, 1] - pb[ib, 1])
+            la, lb = _is_lost(spans.get(a, []), t), _is_lost(spans.get(b, []), t)
+            both_live = ~la & ~lb
+            one_lost = la ^ lb
+            if both_live.any():
+                live_min = min(live_min, float(d[both_live].min()))
+            if one_lost.any():
+                lost_min = min(lost_min, float(d[one_lost].min()))
+    return (None if live_min == math.inf else live_min, None if lost_min == math.inf else lost_min)
+
+
+def fault_metrics(
+    rec: RecordingData,
+    faults: list[dict[str, Any]],
+    series: dict[str, RobotSeries | None],
+    kinds: dict[str, str],
+) -> list[dict[str, Any]]:
+    """detected_s (until the roster changed, or for a coordinator loss until every robot's command
+    was zero) and recovered_s (until every remaining robot is back within the settle tolerance for
+    1 s) per executed fault."""
+    lost = lost_times(rec)
+    stamps, ok = _ok_timeline(series, kinds)
+    roster_changes = [t for t, _ in _events(rec, "roster")]
+    out = []
+    for k, f in enumerate(faults):
+        t0 = float(f.get("executed_s", f["t_s"]))
+        t_next = (
+            float(faults[k + 1].get("executed_s", faults[k + 1]["t_s"]))
+            if k + 1 < len(faults)
+            else None
+        )
+        robot = f.get("robot", "")
+        detected: float | None = None
+        if f["kind"] in ("kill_agent", "hang_agent", "restart_agent", "mocap_dropout"):
+            if robot in lost and lost[robot] >= t0 - 1e-9:
+                detected = lost[robot] - t0
+            elif f["kind"] == "restart_agent":
+                later = [t for t in roster_changes if t >= t0]
+                detected = later[0] - t0 if later else None
+        elif f["kind"] in ("kill_coordinator", "restart_coordinator"):
+            detected = _all_stopped_after(rec, kinds, t0)
+        recovered = settle_time(stamps, ok, t0, hold_s=SETTLE_HOLD_S, t_next_event_s=t_next)
+        out.append({**f, "detected_s": detected, "recovered_s": recovered})
+    return out
+
+
+def _all_stopped_after(rec: RecordingData, kinds: dict[str, str], t0: float) -> float | None:
+    """Seconds after ``t0`` until every robot's commanded speed was zero (coordinator loss)."""
+    worst = 0.0
+    for rid in kinds:
+        ent = f"robots/{rid}/cmd/u"
+        if ent not in rec.series_entities():
+            continue
+        t, u = rec.series(ent)
+        t = t * NS
+        after = (t >= t0) & (np.abs(u) < 1e-9)
+        if not after.any():
+            return None
+        worst = max(worst, float(t[after][0] - t0))
+    return worst
 
 
 def plot(rec: RecordingData, scenario: Scenario, out_dir: Path) -> list[Path]:
@@ -273,9 +394,9 @@ def report(run_dir: Path, *, clock: str | None = None) -> dict[str, Any]:
     meta_file = run_dir / "run.json"
     meta = json.loads(meta_file.read_text()) if meta_file.exists() else {}
     rec = read_recording(rrd)
-    metrics = compute_metrics(rec, scenario, clock or meta.get("clock", scenario.run.clock))
-    if "faults" in meta:
-        metrics["faults"] = meta["faults"]
+    metrics = compute_metrics(
+        rec, scenario, clock or meta.get("clock", scenario.run.clock), meta.get("faults", [])
+    )
     metrics = _json_safe(metrics)
     (run_dir / "metrics.json").write_text(json.dumps(metrics, indent=2, allow_nan=False))
     plot(rec, scenario, run_dir)
@@ -320,6 +441,13 @@ def format_table(metrics: dict[str, Any]) -> str:
         f"{e['kind']}@{e['t_s']:.1f}s:{f(e['settle_s'], 1, 2)}" for e in metrics["steering_events"]
     ]
     lines.append("settle [s]: " + (", ".join(settles) or "no steering events"))
+    for fault in metrics["faults"]:
+        lines.append(
+            f"fault {fault['kind']} {fault.get('robot', '')} @{fault['t_s']:.1f}s: "
+            f"detected {f(fault['detected_s'], 1, 3)} s, recovered {f(fault['recovered_s'], 1, 2)} s"
+        )
+    if metrics.get("min_distance_to_lost_m") is not None:
+        lines.append(f"min distance to a lost robot {metrics['min_distance_to_lost_m']:.3f} m")
     lat = metrics["latency_ms"]
     lines.append(
         f"pose->cmd latency p50 {f(lat['pose_to_cmd_p50'], 1, 2)} ms, "

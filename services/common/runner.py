@@ -72,6 +72,12 @@ def common_parser(prog: str, description: str) -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, default=None, help="override [run] duration_s")
     p.add_argument("--viewer-url", default=None, help="also stream to a Rerun viewer at this URL")
     p.add_argument("--no-rrd", action="store_true", help="do not write an .rrd file")
+    p.add_argument(
+        "--incarnation",
+        type=int,
+        default=0,
+        help="restart count (a restarted process writes <name>-r<N>.rrd, not over the first one)",
+    )
     p.add_argument("--log-level", default="INFO")
     return p
 
@@ -114,6 +120,8 @@ def run_service(
 ) -> int:
     ns = parser.parse_args(argv)
     name = process(ns) if callable(process) else process
+    if ns.incarnation:
+        name = f"{name}-r{ns.incarnation}"
     logging.basicConfig(
         level=getattr(logging, str(ns.log_level).upper(), logging.INFO),
         format=f"%(asctime)s {name} %(levelname)s %(name)s: %(message)s",
