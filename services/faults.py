@@ -39,41 +39,19 @@ FLEET_KEYS: dict[str, Callable[[str], str]] = {
     "roster": keys.roster,
     "faults": keys.faults,
 }
-_PARAMS: dict[str, set[str]] = {
-    "kill_agent": set(),
-    "hang_agent": {"for_s"},
-    "restart_agent": set(),
-    "kill_coordinator": set(),
-    "restart_coordinator": set(),
-    "mocap_dropout": {"for_s"},
-    "mocap_delay": {"ms", "for_s"},
-    "garbage": {"key", "count", "seed"},
-}
-_NEEDS_ROBOT = {"kill_agent", "hang_agent", "restart_agent", "mocap_dropout"}
 
 
 def validate(fault: FaultSpec) -> None:
-    """Reject a fault the injector cannot execute, naming the problem."""
-    where = f"[faults] {fault.kind}@{fault.t_s}s"
-    unknown = set(fault.params) - _PARAMS[fault.kind]
-    if unknown:
-        allowed = ", ".join(sorted(_PARAMS[fault.kind])) or "none"
-        raise ScenarioError(f"{where}: unknown key {sorted(unknown)[0]!r}; allowed: {allowed}")
-    if fault.kind in _NEEDS_ROBOT and not fault.robot_id:
-        raise ScenarioError(f"{where}: needs robot = <id>")
-    for name in ("for_s", "ms", "count"):
-        v = fault.params.get(name)
-        if v is not None and (isinstance(v, bool) or not isinstance(v, int | float) or v <= 0):
-            raise ScenarioError(f"{where} {name}: must be a positive number, got {v!r}")
-    if fault.kind == "mocap_delay" and "ms" not in fault.params:
-        raise ScenarioError(f"{where}: needs ms = <delay>")
-    if fault.kind == "garbage":
-        key = fault.params.get("key")
-        if key not in PER_ROBOT_KEYS and key not in FLEET_KEYS:
-            known = ", ".join([*PER_ROBOT_KEYS, *FLEET_KEYS])
-            raise ScenarioError(f"{where} key: must be one of {known}, got {key!r}")
-        if key in PER_ROBOT_KEYS and not fault.robot_id:
-            raise ScenarioError(f"{where}: key {key!r} is per robot; needs robot = <id>")
+    """What the scenario parser cannot check alone: the garbage key's name and robot."""
+    if fault.kind != "garbage":
+        return
+    where = f"[faults] garbage@{fault.t_s}s"
+    key = fault.params.get("key")
+    if key not in PER_ROBOT_KEYS and key not in FLEET_KEYS:
+        known = ", ".join([*PER_ROBOT_KEYS, *FLEET_KEYS])
+        raise ScenarioError(f"{where} key: must be one of {known}, got {key!r}")
+    if key in PER_ROBOT_KEYS and not fault.robot_id:
+        raise ScenarioError(f"{where}: key {key!r} is per robot; needs robot = <id>")
 
 
 def garbage_key(fault: FaultSpec, fleet: str) -> str:

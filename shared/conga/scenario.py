@@ -23,16 +23,19 @@ LAWS = ("paper", "frenet")
 PROPAGATIONS = ("spatial", "time")
 CLOCKS = ("lockstep", "realtime")
 PROFILES = ("optical", "uwb")
-FAULT_KINDS = (
-    "kill_agent",
-    "hang_agent",
-    "restart_agent",
-    "kill_coordinator",
-    "restart_coordinator",
-    "mocap_dropout",
-    "mocap_delay",
-    "garbage",
-)
+# Fault kinds and the extra keys each takes (executed by the launcher, services/faults.py).
+FAULT_PARAMS: dict[str, frozenset[str]] = {
+    "kill_agent": frozenset(),
+    "hang_agent": frozenset({"for_s"}),
+    "restart_agent": frozenset(),
+    "kill_coordinator": frozenset(),
+    "restart_coordinator": frozenset(),
+    "mocap_dropout": frozenset({"for_s"}),
+    "mocap_delay": frozenset({"ms", "for_s"}),
+    "garbage": frozenset({"key", "count", "seed"}),
+}
+FAULT_KINDS = tuple(FAULT_PARAMS)
+_FAULT_NEEDS_ROBOT = {"kill_agent", "hang_agent", "restart_agent", "mocap_dropout"}
 
 
 class ScenarioError(ValueError):
@@ -344,6 +347,14 @@ def _faults(t: Mapping[str, Any], robot_ids: set[str]) -> tuple[FaultSpec, ...]:
                 f"{sub} robot: {robot!r} is not in [[robots]]; known: {', '.join(sorted(robot_ids))}"
             )
         params = {k: v for k, v in e.items() if k not in ("t_s", "kind", "robot")}
+        _keys(f"{sub} ({kind})", params, set(FAULT_PARAMS[kind]))
+        if kind in _FAULT_NEEDS_ROBOT and not robot:
+            raise ScenarioError(f"{sub}: {kind} needs robot = <id>")
+        for name in ("for_s", "ms", "count"):
+            if name in params:
+                _num(sub, params, name, gt=0)
+        if kind == "mocap_delay" and "ms" not in params:
+            raise ScenarioError(f"{sub}: mocap_delay needs ms = <delay>")
         out.append(
             FaultSpec(
                 t_s=_num(sub, e, "t_s", required=True, ge=0),

@@ -75,6 +75,12 @@ def test_teleop_script_parsed_and_sorted() -> None:
             "'z' is not",
         ),
         (minimal(faults={"events": [{"t_s": 1, "kind": "nuke"}]}), "kind: must be one of"),
+        (
+            minimal(faults={"events": [{"t_s": 1, "kind": "hang_agent", "robot": "a", "for": 2}]}),
+            "unknown key 'for'; allowed: for_s",
+        ),
+        (minimal(faults={"events": [{"t_s": 1, "kind": "kill_agent"}]}), "needs robot"),
+        (minimal(faults={"events": [{"t_s": 1, "kind": "mocap_delay"}]}), "needs ms"),
         (minimal(run={"clock": "sundial"}), r"\[run\] clock"),
         (minimal(path={"start": [0, "x"]}), r"\[path\] start"),
         (minimal(path={"goal_m": 1.0, "bend_m": 2.0}), "bend_m: must be <= goal_m"),
