@@ -90,6 +90,19 @@ def steering_events(rec: RecordingData) -> list[tuple[float, str, float]]:
     return out
 
 
+def final_order(rec: RecordingData, scenario: Scenario) -> list[str]:
+    """The line order of the last roster change (the scenario's order if it never changed)."""
+    order = list(scenario.robot_ids)
+    for _, text in _events(rec, "roster"):
+        try:
+            roster = json.loads(text)
+        except json.JSONDecodeError:
+            continue
+        if isinstance(roster, dict) and isinstance(roster.get("order"), list):
+            order = [str(r) for r in roster["order"]]
+    return order
+
+
 def final_roles(rec: RecordingData, scenario: Scenario) -> dict[str, str]:
     roles = {rid: ("leader" if i == 0 else "follower") for i, rid in enumerate(scenario.robot_ids)}
     for _, text in _events(rec, "roster"):
@@ -172,6 +185,7 @@ def compute_metrics(
             "gap_err_min_m": float(gap_err.min()) if len(gap_err) else None,
             "gap_err_max_m": float(gap_err.max()) if len(gap_err) else None,
         },
+        "final_order": final_order(rec, scenario),
         "min_separation_m": live_min,
         "min_distance_to_lost_m": lost_min,
         "steering_events": steering,

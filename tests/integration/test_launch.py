@@ -3,14 +3,12 @@
 from __future__ import annotations
 
 import json
-import os
 import signal
-import subprocess
-import sys
 import time
 from pathlib import Path
 
 import pytest
+from fleet import finish, launch
 
 from conga.telemetry import read_recording
 
@@ -47,40 +45,6 @@ def write_scenario(
     p = tmp_path / f"{name}.toml"
     p.write_text(SCENARIO.format(name=name, propagation=propagation, duration=duration))
     return p
-
-
-def launch(scenario: Path, run_dir: Path, *extra: str) -> subprocess.Popen[str]:
-    env = dict(os.environ, RERUN_ANALYTICS="0")
-    return subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "services.cli",
-            "launch",
-            str(scenario),
-            "--run-dir",
-            str(run_dir),
-            *extra,
-        ],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-        env=env,
-    )
-
-
-def finish(proc: subprocess.Popen[str], timeout_s: float = 240.0) -> str:
-    try:
-        out, _ = proc.communicate(timeout=timeout_s)
-    except subprocess.TimeoutExpired:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            out, _ = proc.communicate(timeout=30)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            out, _ = proc.communicate()
-        pytest.fail(f"launcher did not finish in {timeout_s} s:\n{out}")
-    return out
 
 
 def test_lockstep_run_meets_the_bars(tmp_path: Path) -> None:
