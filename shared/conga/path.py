@@ -26,7 +26,7 @@ from conga.geometry import wrap_angle
 FloatArray = NDArray[np.float64]
 
 _GL_X, _GL_W = np.polynomial.legendre.leggauss(5)
-_TABLE_STEP_M = 0.01  # arc length between table nodes; u(s) Hermite error is ~1e-12 at this size
+_TABLE_STEP_M = 0.01  # arc length between table nodes; u(s) Hermite error is <~1e-8 m at this size
 _MIN_POINT_GAP_M = 1e-9
 
 
@@ -364,7 +364,11 @@ class Path:
     # --- editing (returns new paths; the original is untouched) -------------------------------
 
     def truncated(self, s_end_m: float) -> Path:
-        """The path up to ``s_end_m``; everything at ``s <= s_end_m`` evaluates bit-identically."""
+        """The path up to ``s_end_m``; everything at ``s < s_end_m`` evaluates bit-identically.
+
+        At ``s_end_m`` itself too, unless it is a segment boundary: there the cut path ends on the
+        segment before it (the left limit) while the original reads the segment after it.
+        """
         s_end = float(self.clip_s(s_end_m))
         kept: list[Segment] = []
         for seg in self.segments:

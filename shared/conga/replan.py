@@ -14,6 +14,7 @@ behind the leader keep driving exactly what the leader drove) and appends
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Literal
 
 import numpy as np
@@ -24,6 +25,7 @@ from conga.path import FloatArray, Path, PathError, Segment, line_segment
 
 Method = Literal["bspline", "barycentric"]
 METHODS: tuple[Method, ...] = ("bspline", "barycentric")
+_BEND_FIT_STEPS = 8
 
 
 def extend(
@@ -54,14 +56,22 @@ def extend(
 
     s0 = float(path.clip_s(s_from_m))
     kept = path.truncated(s0)
-    at = path.evaluate(s0)
+    # The joint state comes from the kept part: at a segment boundary ``path.evaluate(s0)`` would
+    # read the segment that starts there, which is dropped (and may differ after a C0 re-plan).
+    at = kept.evaluate(s0)
     p0 = np.array([float(at.x_m), float(at.y_m)])
     th0, k0 = float(at.theta_rad), float(at.kappa_per_m)
     if method == "bspline":
-        bend_seg = _quintic_bend(p0, th0, k0, turn_rad, bend, s0)
+
+        def make(length_m: float) -> Segment:
+            return _quintic_bend(p0, th0, k0, turn_rad, length_m, s0)
     else:
-        behind = path.position(max(path.s_start_m, s0 - 0.25 * goal_m))
-        bend_seg = _barycentric_bend(p0, th0, behind, turn_rad, bend, s0)
+        behind = kept.position(max(path.s_start_m, s0 - 0.25 * goal_m))
+
+        def make(length_m: float) -> Segment:
+            return _barycentric_bend(p0, th0, behind, turn_rad, length_m, s0)
+
+    bend_seg = _bend_within(make, bend, goal_m)
     end = bend_seg.spline(bend_seg.u_hi)
     tail_heading = _end_heading(bend_seg)
     segments = [bend_seg]
@@ -76,6 +86,26 @@ def extend_straight(path: Path, length_m: float) -> Path:
     s_end = path.s_end_m
     end = path.position(s_end)
     return path.appended(line_segment(end, float(path.heading(s_end)), length_m, s0_m=s_end))
+
+
+def _bend_within(make: Callable[[float], Segment], bend_m: float, goal_m: float) -> Segment:
+    """``make(bend_m)``, shortened until its arc length fits in ``goal_m``.
+
+    A bend's arc length is only close to its nominal length (a few per cent longer on sharp turns),
+    so with ``bend_m`` near ``goal_m`` the head would land beyond ``goal_m``. The length scales
+    almost linearly with the nominal one, so a few rescaling steps suffice.
+    """
+    seg = make(bend_m)
+    for _ in range(_BEND_FIT_STEPS):
+        if seg.length_m <= goal_m:
+            return seg
+        bend_m *= (goal_m / seg.length_m) * (1.0 - 1e-9)
+        seg = make(bend_m)
+    if seg.length_m > goal_m:
+        raise PathError(
+            f"could not fit the bend into goal_m={goal_m}: its arc length is {seg.length_m}"
+        )
+    return seg
 
 
 def _end_heading(seg: Segment) -> float:
@@ -139,12 +169,17 @@ def _barycentric_bend(
     return Segment.build(spline, kind="barycentric", s0_m=s0, u_lo=0.0, u_hi=x_end)
 
 
-def joint_report(old: Path, new: Path, s_joint_m: float, eps_m: float = 1e-4) -> dict[str, float]:
+def joint_report(old: Path, new: Path, s_joint_m: float, eps_m: float = 0.0) -> dict[str, float]:
     """Continuity of ``new`` at the joint: position, heading and curvature jumps across it.
 
+    With ``eps_m == 0`` the jumps are exact one-sided limits: ``old`` on its segment ending at the
+    joint against ``new`` on its segment starting there. ``eps_m > 0`` compares ``old`` at
+    ``s - eps`` with ``new`` at ``s + eps`` instead (which also counts ``2 eps`` of travel).
     Used by the interpolation comparison (paper Fig. 5) and by tests.
     """
-    before = old.evaluate(s_joint_m - eps_m)
+    if not (np.isfinite(eps_m) and eps_m >= 0):
+        raise PathError(f"eps_m must be finite and >= 0, got {eps_m}")
+    before = old.truncated(s_joint_m).evaluate(s_joint_m - eps_m)
     after = new.evaluate(s_joint_m + eps_m)
     tail = new.evaluate(np.linspace(s_joint_m, new.s_end_m, 400))
     return {
