@@ -222,3 +222,42 @@ def in_link_order(
     callback must only decode and hand over (it runs on the network thread).
     """
     return zenoh.handlers.Callback(callback, indirect=False)
+
+
+class TickOrder:
+    """Which clock ticks to use: each one newer than the last used, so replays and duplicates drop.
+
+    Thread-safe: the callbacks of several links (the simulator's, a stranger's) may call it at
+    once. A forged tick far in the future must not silence the real clock for good, so ``resync``
+    consecutive ticks (each one more than the one before) below the mark are taken as the clock
+    (a restarted simulator looks the same); replays of scattered old ticks never line up like that.
+    """
+
+    def __init__(self, resync: int = 3) -> None:
+        if resync < 2:
+            raise ValueError(f"resync must be >= 2, got {resync}")
+        self._resync = resync
+        self._lock = threading.Lock()
+        self._last: int | None = None
+        self._run_last: int | None = None
+        self._run = 0
+
+    @property
+    def last(self) -> int | None:
+        """The last tick accepted (None before the first)."""
+        with self._lock:
+            return self._last
+
+    def accept(self, tick: int) -> bool:
+        """Whether to use ``tick`` (it becomes the last accepted one if so)."""
+        with self._lock:
+            if self._last is None or tick > self._last:
+                self._last, self._run_last, self._run = tick, None, 0
+                return True
+            consecutive = self._run_last is not None and tick == self._run_last + 1
+            self._run = self._run + 1 if consecutive else 1
+            self._run_last = tick
+            if self._run < self._resync:
+                return False
+            self._last, self._run_last, self._run = tick, None, 0
+            return True

@@ -3,9 +3,17 @@
 :class:`AgentCore` is the pure logic (no Zenoh, no clock): the complementary pose filter (predict
 with measured odometry increments, correct with mocap, the measurement moved forward by the
 odometry seen since it was taken), the paper law's per-robot working frame, the stale-input
-watchdogs (ages in simulation time) and the emergency-stop latch. :class:`AgentService` is the
-process around it: Zenoh inputs into a :class:`Mailbox`, one computation per tick, the command out
-through a :class:`Driver`, AgentStatus at ~10 Hz of simulation time, telemetry.
+watchdogs (ages in simulation time) and the emergency-stop latch (:mod:`.estop`).
+:class:`AgentService` is the process around it: Zenoh inputs through :class:`.inputs.AgentInputs`
+(replays, duplicates and other robots' messages dropped and counted), one computation per tick,
+the command out through a :class:`Driver`, AgentStatus at ~10 Hz of simulation time, telemetry,
+and the state queryable a restarted coordinator asks (:mod:`.state`).
+
+Faults: when the coordinator's liveliness token goes (killed: seen in tens of ms) the reference
+counts as stale at once, so the robot is commanded zero from the next tick on; a hung coordinator
+is caught by the stale-reference watchdog (``stale_s`` of simulation time). Fresh references from
+a coordinator that comes back resume tracking. Odometry that jumps further than the robot can
+drive in the time between two samples is not used to predict (a forged or restarted base).
 
 When to compute tick k: once the agent holds ``Tick(k)`` (so its own pose of tick k, published
 before the tick on the same link, is in) and the ``Reference`` of tick k. It does not wait for the
@@ -18,8 +26,9 @@ agent's command, so an agent must answer every tick.
 from __future__ import annotations
 
 import logging
+import math
 import time
-from collections import OrderedDict, deque
+from collections import OrderedDict
 from collections.abc import Callable
 from typing import Any
 
@@ -40,8 +49,10 @@ from conga.messages import (
     AgentStatus,
     Message,
     Odometry,
+    PathMessage,
     Pose,
     Reference,
+    Roster,
     Status,
     TeleopCommand,
     TeleopKind,
@@ -52,12 +63,23 @@ from conga.telemetry import Telemetry
 from services.common.bus import Mailbox, RateLimitedLog, decoding_callback, in_link_order
 from services.robot_agent.config import AgentConfig
 from services.robot_agent.drivers import Driver
+from services.robot_agent.estop import EstopLatch
+from services.robot_agent.inputs import AgentInputs
+from services.robot_agent.state import replies
 
 log = logging.getLogger(__name__)
 
 NO_INPUT_AGE_MS = 1e9
 """AgentStatus age reported for an input never received (the field must be finite)."""
 _ODOM_HISTORY = 256  # ticks of odometry kept to move delayed measurements forward
+# An odometry step is used only if the base could have driven it: twice its limits, plus slack.
+_ODOM_SPEED_FACTOR = 2.0
+_ODOM_SLACK_M = 0.005
+_ODOM_SLACK_RAD = 0.05
+SMALL_MESSAGE_BYTES = 4096
+"""Largest pose, reference, tick or teleop payload the agent decodes (they are ~200 bytes)."""
+ROSTER_BYTES = 64 * 1024
+_QUERIES = "queries"
 
 XYT = tuple[float, float, float]
 
@@ -77,11 +99,12 @@ class AgentCore:
         self._odom: Odometry | None = None
         self._odom_history: OrderedDict[int, XYT] = OrderedDict()
         self._frame_rad: float | None = None
-        self._estop = False
-        self._teleop: deque[TeleopCommand] = deque()
+        self._estop = EstopLatch(cfg.robot_id, log)
         self._stale: dict[str, bool | None] = {"pose": None, "reference": None}
         self.rejected = 0
         """Mocap measurements the filter's gate rejected as outliers."""
+        self.odometry_jumps = 0
+        """Odometry steps too long for the base to have driven (not used to predict)."""
         self.pose_age_s: float | None = None
         self.reference_age_s: float | None = None
 
@@ -91,16 +114,18 @@ class AgentCore:
 
     @property
     def estopped(self) -> bool:
-        return self._estop
+        return self._estop.latched
 
     @property
     def frame_rad(self) -> float | None:
         return self._frame_rad
 
-    def teleop(self, cmd: TeleopCommand) -> None:
-        """Queue an operator command; estop / release apply at the first tick stamped >= it."""
-        if cmd.kind in (TeleopKind.ESTOP, TeleopKind.RELEASE):
-            self._teleop.append(cmd)
+    def teleop(self, cmd: TeleopCommand) -> str | None:
+        """Queue an operator command (estop / release apply at the first tick stamped >= it).
+
+        Returns None, or why the command was dropped (a replay, a release older than the stop).
+        """
+        return self._estop.offer(cmd)
 
     def on_tick(
         self,
@@ -109,14 +134,20 @@ class AgentCore:
         pose: Pose | None,
         reference: Reference | None,
         odometry: Odometry | None,
+        coordinator_alive: bool = True,
     ) -> tuple[Command, Status, LawOutput | None]:
-        """The command for the tick stamped ``stamp_ns`` from the latest inputs (None: none yet)."""
-        self._apply_teleop(stamp_ns)
-        self._update_filter(pose, odometry)
+        """The command for the tick stamped ``stamp_ns`` from the latest inputs (None: none yet).
+
+        ``coordinator_alive`` False (its liveliness token is gone): the reference is stale now.
+        """
+        estop = self._estop.update(stamp_ns)
+        self._update_filter(stamp_ns, pose, odometry)
         pose_ok, self.pose_age_s = self._watch("pose", pose, stamp_ns)
-        ref_ok, self.reference_age_s = self._watch("reference", reference, stamp_ns)
+        ref_ok, self.reference_age_s = self._watch(
+            "reference", reference, stamp_ns, gone=not coordinator_alive
+        )
         frame = 0.0 if reference is None else self._select_frame(reference.theta_rad)
-        if self._estop:
+        if estop:
             return ZERO, Status.ESTOP, None
         if not pose_ok or self._estimate is None:
             return ZERO, Status.STALE_POSE, None
@@ -138,29 +169,34 @@ class AgentCore:
         )
         return out.sent, Status.TRACKING, out
 
-    def _apply_teleop(self, stamp_ns: int) -> None:
-        while self._teleop and self._teleop[0].stamp_ns <= stamp_ns:
-            cmd = self._teleop.popleft()
-            latch = cmd.kind is TeleopKind.ESTOP
-            if latch and not self._estop:
-                log.warning("%s: emergency stop (from %s): latched", self.cfg.robot_id, cmd.source)
-            elif not latch and self._estop:
-                log.info("%s: emergency stop released (by %s)", self.cfg.robot_id, cmd.source)
-            self._estop = latch
-
-    def _update_filter(self, pose: Pose | None, odometry: Odometry | None) -> None:
+    def _update_filter(self, stamp_ns: int, pose: Pose | None, odometry: Odometry | None) -> None:
         if odometry is not None and (self._odom is None or odometry.tick != self._odom.tick):
-            if self._odom is not None and odometry.tick < self._odom.tick:
+            last = self._odom
+            if last is not None and odometry.tick < last.tick:
                 self._odom_history.clear()  # the base restarted: its odometry frame is new
-            elif self._odom is not None and self._estimate is not None:
-                increment = odometry_increment(_xyt(self._odom), _xyt(odometry))
-                self._estimate = predict(self._estimate, increment, odometry.stamp_ns)
+            elif last is not None and self._estimate is not None:
+                increment = odometry_increment(_xyt(last), _xyt(odometry))
+                if self._drivable(increment, odometry.stamp_ns - last.stamp_ns):
+                    self._estimate = predict(self._estimate, increment, odometry.stamp_ns)
+                else:
+                    self.odometry_jumps += 1
+                    self._odom_history.clear()  # a new frame from here on
+                    log.warning(
+                        "%s: odometry jumped %.3f m / %.3f rad in %.3f s: not used (%d so far)",
+                        self.cfg.robot_id,
+                        math.hypot(increment[0], increment[1]),
+                        increment[2],
+                        (odometry.stamp_ns - last.stamp_ns) * 1e-9,
+                        self.odometry_jumps,
+                    )
             self._odom = odometry
             self._odom_history[odometry.tick] = _xyt(odometry)
             while len(self._odom_history) > _ODOM_HISTORY:
                 self._odom_history.popitem(last=False)
         if pose is None or (pose.tick, pose.seq) == self._used_pose:
             return
+        if pose.stamp_ns > stamp_ns + self.cfg.stale_ns:
+            return  # measured "after" this tick by more than the watchdog allows: not real
         self._used_pose = (pose.tick, pose.seq)
         x, y, th = self._brought_forward(pose)
         if self._estimate is None:
@@ -169,6 +205,15 @@ class AgentCore:
         self._estimate, accepted = correct(self._estimate, x, y, th, pose.stamp_ns, self.cfg.filter)
         if not accepted:
             self.rejected += 1
+
+    def _drivable(self, increment: XYT, dt_ns: int) -> bool:
+        """Whether the base could have moved by ``increment`` in ``dt_ns``."""
+        if dt_ns <= 0:
+            return False
+        dt_s, lim = dt_ns * 1e-9, self.cfg.limits
+        reach_m = _ODOM_SPEED_FACTOR * lim.u_max_mps * dt_s + _ODOM_SLACK_M
+        turn_rad = _ODOM_SPEED_FACTOR * lim.omega_max_radps * dt_s + _ODOM_SLACK_RAD
+        return math.hypot(increment[0], increment[1]) <= reach_m and abs(increment[2]) <= turn_rad
 
     def _brought_forward(self, pose: Pose) -> XYT:
         """The measurement moved by the odometry since its tick (mocap latency, in sim time)."""
@@ -179,17 +224,35 @@ class AgentCore:
         ox, oy = rotate(dx, dy, pose.theta_rad)
         return pose.x_m + ox, pose.y_m + oy, wrap(pose.theta_rad + dth)
 
-    def _watch(self, what: str, msg: Message | None, stamp_ns: int) -> tuple[bool, float | None]:
-        """Whether ``msg`` is fresh at ``stamp_ns``, and its age; log each change once."""
+    def _watch(
+        self, what: str, msg: Message | None, stamp_ns: int, *, gone: bool = False
+    ) -> tuple[bool, float | None]:
+        """Whether ``msg`` is fresh at ``stamp_ns``, and its age; log each change once.
+
+        Fresh: at most ``stale_s`` old, and not stamped more than that after the tick (a message
+        from the future is not real). ``gone``: its source left, so nothing is fresh.
+        """
         age_s = None if msg is None else max(0, stamp_ns - msg.stamp_ns) * 1e-9
-        fresh = msg is not None and stamp_ns - msg.stamp_ns <= self.cfg.stale_ns
+        stale_ns = self.cfg.stale_ns
+        fresh = not gone and msg is not None and -stale_ns <= stamp_ns - msg.stamp_ns <= stale_ns
         was_stale, rid = self._stale[what], self.cfg.robot_id
         if not fresh and was_stale is None:
             log.info("%s: no fresh %s yet: commanding zero", rid, what)
         elif not fresh and not was_stale:
-            shown = "none received" if age_s is None else f"age {age_s:.3f} s"
+            if gone:
+                shown = "its source is gone"
+            elif msg is None:
+                shown = "none received"
+            elif msg.stamp_ns > stamp_ns:
+                shown = f"stamped {(msg.stamp_ns - stamp_ns) * 1e-9:.3f} s ahead"
+            else:
+                shown = f"age {age_s:.3f} s"
             log.warning(
-                "%s: %s stale (%s > %.3f s): commanding zero", rid, what, shown, self.cfg.stale_s
+                "%s: %s stale (%s; limit %.3f s): commanding zero",
+                rid,
+                what,
+                shown,
+                self.cfg.stale_s,
             )
         elif fresh and was_stale:
             log.info("%s: %s fresh again (age %.3f s)", rid, what, age_s)
@@ -225,6 +288,7 @@ class AgentService:
     ) -> None:
         self.core = AgentCore(cfg)
         self.problems = problems or RateLimitedLog(log)
+        self.inputs = AgentInputs(cfg.robot_id, future_ns=cfg.stale_ns)
         self._cfg = cfg
         self._fleet = fleet
         self._session = session
@@ -246,32 +310,36 @@ class AgentService:
 
     def start(self) -> None:
         s, f, rid, problems = self._session, self._fleet, self._cfg.robot_id, self.problems
-        mail = self._mail
-        # In link order: a Tick must reach the loop after the poses published before it.
+        inputs, mail = self.inputs, self._mail
+
+        def small(cls: type[Any], deliver: Callable[[Any], None]) -> Any:
+            # In link order: a Tick must reach the loop after the poses published before it (and
+            # an estop after the tick its sender had seen).
+            return in_link_order(
+                decoding_callback(cls, deliver, problems, max_bytes=SMALL_MESSAGE_BYTES)
+            )
+
         self._declared += [
+            s.declare_subscriber(keys.pose(f, rid), small(Pose, self._offer(inputs.offer_pose))),
             s.declare_subscriber(
-                keys.pose(f, rid),
-                in_link_order(decoding_callback(Pose, self._mine("pose"), problems)),
+                keys.reference(f, rid), small(Reference, self._offer(inputs.offer_reference))
+            ),
+            s.declare_subscriber(keys.tick(f), small(Tick, self._offer(inputs.offer_tick))),
+            s.declare_subscriber(keys.teleop(f), small(TeleopCommand, self._on_teleop)),
+            s.declare_subscriber(
+                keys.path(f),
+                decoding_callback(PathMessage, self._offer(inputs.offer_path), problems),
             ),
             s.declare_subscriber(
-                keys.reference(f, rid),
-                in_link_order(decoding_callback(Reference, self._mine("reference"), problems)),
-            ),
-            s.declare_subscriber(
-                keys.tick(f),
-                in_link_order(
-                    decoding_callback(Tick, lambda m: mail.put_latest("tick", m), problems)
-                ),
-            ),
-            s.declare_subscriber(
-                keys.teleop(f),
-                in_link_order(
-                    decoding_callback(TeleopCommand, lambda m: mail.push("teleop", m), problems)
+                keys.roster(f),
+                decoding_callback(
+                    Roster, self._offer(inputs.offer_roster), problems, max_bytes=ROSTER_BYTES
                 ),
             ),
             s.liveliness().declare_subscriber(
                 keys.coordinator_alive(f), self._on_coordinator, history=True
             ),
+            s.declare_queryable(keys.agent_state(f, rid), lambda q: mail.push(_QUERIES, q)),
         ]
         self._status_pub = s.declare_publisher(keys.agent_status(f, rid))
         # The token last: mocap_sim waits for it, so everything above is in place by tick 0.
@@ -285,14 +353,21 @@ class AgentService:
             self._cfg.filter,
         )
 
-    def _mine(self, slot: str) -> Callable[[Pose | Reference], None]:
-        def deliver(msg: Pose | Reference) -> None:
-            if msg.robot_id != self._cfg.robot_id:
-                self.problems.warning(
-                    "unknown_robot", "dropped a %s of robot %r", type(msg).__name__, msg.robot_id
-                )
+    def _offer(self, offer: Callable[[Any], str | None]) -> Callable[[Any], None]:
+        """A delivery callback: keep the message if ``offer`` takes it, else count why not."""
+        rid = self._cfg.robot_id
+
+        def deliver(msg: Message) -> None:
+            why = offer(msg)
+            if why is None:
+                self._mail.notify()
                 return
-            self._mail.put_latest(slot, msg)
+            robot = getattr(msg, "robot_id", None)
+            tick = getattr(msg, "tick", getattr(msg, "path_id", None))
+            self.problems.warning(
+                why, "%s: dropped a %s (robot %r, tick %s): %s", rid, type(msg).__name__, robot,
+                tick, why,
+            )  # fmt: skip
 
         return deliver
 
@@ -308,19 +383,34 @@ class AgentService:
         alive: bool | None = self._mail.latest("coordinator_alive")
         return alive
 
+    def _on_teleop(self, cmd: TeleopCommand) -> None:
+        # Only what the agent acts on is queued, so a flood of other kinds cannot push out an estop.
+        if cmd.kind in (TeleopKind.ESTOP, TeleopKind.RELEASE):
+            self._mail.push("teleop", cmd)
+
     def _on_coordinator(self, sample: zenoh.Sample) -> None:
-        self._mail.put_latest("coordinator_alive", sample.kind == zenoh.SampleKind.PUT)
+        alive = sample.kind == zenoh.SampleKind.PUT
+        if alive:
+            self.inputs.coordinator_back()
+        self._mail.put_latest("coordinator_alive", alive)
 
     def step(self, timeout_s: float) -> bool:
         self._version = self._mail.wait(self._version, timeout_s)
+        for query in self._mail.drain(_QUERIES):
+            self._answer(query)
         for cmd in self._mail.drain("teleop"):
-            self.core.teleop(cmd)
-        tick: Tick | None = self._mail.latest("tick")
+            why = self.core.teleop(cmd)
+            if why is not None:
+                self.problems.warning(
+                    why, "%s: dropped a %s teleop command (seq %d): %s", self._cfg.robot_id,
+                    cmd.kind, cmd.seq, why,
+                )  # fmt: skip
+        tick = self.inputs.tick
         if tick is None or tick.tick == self._done_tick:
             return True
         if tick.tick != self._pending_tick:
             self._pending_tick, self._pending_since_s = tick.tick, self._wall_s()
-        reference: Reference | None = self._mail.latest("reference")
+        reference = self.inputs.reference
         if self._ready(tick, reference):
             self._compute(tick, reference)
         return True
@@ -330,9 +420,11 @@ class AgentService:
             self._reference_late = False
             return True
         if ref is not None and ref.tick > tick.tick:
-            return False  # a newer reference: its Tick is on the way
+            # A newer reference: its Tick is on the way, unless it is too far ahead to be real
+            # (then the watchdog calls it stale and the next real one replaces it).
+            return ref.stamp_ns - tick.stamp_ns > self._cfg.stale_ns
         if self._reference_late or self.coordinator_alive is False:
-            return True  # waited in vain last time: do not slow every tick down
+            return True  # waited in vain last time / nobody to wait for: do not slow ticks down
         ref_stamp_ns = 0 if ref is None else ref.stamp_ns
         if tick.stamp_ns - ref_stamp_ns > self._cfg.stale_ns:
             return True
@@ -349,9 +441,13 @@ class AgentService:
         return True
 
     def _compute(self, tick: Tick, ref: Reference | None) -> None:
-        pose: Pose | None = self._mail.latest("pose")
+        pose = self.inputs.pose
         cmd, status, out = self.core.on_tick(
-            stamp_ns=tick.stamp_ns, pose=pose, reference=ref, odometry=self._driver.odometry()
+            stamp_ns=tick.stamp_ns,
+            pose=pose,
+            reference=ref,
+            odometry=self._driver.odometry(),
+            coordinator_alive=self.coordinator_alive is not False,
         )
         if ref is not None:
             wall_ns = ref.pose_sent_wall_ns
@@ -378,35 +474,50 @@ class AgentService:
         changed = status != self._status
         if changed:
             tm.log_event("status", f"{rid} {status}")
+        self._status = status
         last = self._status_sent_ns
         due = last is None or not 0 <= stamp_ns - last < self._cfg.status_period_ns
         if (changed or due) and self._status_pub is not None:
-            self._publish_status(stamp_ns, status)
-        self._status = status
+            self._status_pub.put(self._status_message(stamp_ns).encode())
+            self._status_sent_ns = stamp_ns
 
-    def _publish_status(self, stamp_ns: int, status: Status) -> None:
-        ref: Reference | None = self._mail.latest("reference")
+    def _status_message(self, stamp_ns: int) -> AgentStatus:
+        ref = self.inputs.reference
         pose_age, ref_age = self.core.pose_age_s, self.core.reference_age_s
         msg = AgentStatus(
             seq=self._status_seq,
             stamp_ns=stamp_ns,
             robot_id=self._cfg.robot_id,
             kind=self._cfg.kind,
-            status=status,
+            status=Status.STALE_POSE if self._status is None else self._status,
             last_s_m=0.0 if ref is None else ref.s_m,
             pose_age_ms=NO_INPUT_AGE_MS if pose_age is None else pose_age * 1e3,
             reference_age_ms=NO_INPUT_AGE_MS if ref_age is None else ref_age * 1e3,
         )
         self._status_seq += 1
-        self._status_sent_ns = stamp_ns
-        self._status_pub.put(msg.encode())
+        return msg
+
+    def _answer(self, query: zenoh.Query) -> None:
+        """Reply to a state query (the contract is in :mod:`.state`)."""
+        tick = self.inputs.tick
+        status = self._status_message(0 if tick is None else tick.stamp_ns)
+        key = keys.agent_state(self._fleet, self._cfg.robot_id)
+        try:
+            for payload in replies(
+                status, self.inputs.reference, self.inputs.path, self.inputs.roster
+            ):
+                query.reply(key, payload)
+        except zenoh.ZError as exc:  # the querier left, or its selector does not match the key
+            self.problems.warning("query", "could not answer a state query: %s", exc)
+        finally:
+            query.drop()
 
     def close(self) -> None:
         """Send a zero command (status stopped), then leave the bus; safe to call twice."""
         if self._closed:
             return
         self._closed = True
-        tick: Tick | None = self._mail.latest("tick")
+        tick = self.inputs.tick
         number, stamp_ns = (0, 0) if tick is None else (tick.tick, tick.stamp_ns)
         try:
             sent = self._driver.send(
@@ -417,8 +528,15 @@ class AgentService:
                 status=Status.STOPPED,
             )
             self._record(stamp_ns, sent, Status.STOPPED)
-            log.info("%s: stopped (zero command sent at tick %d)", self._cfg.robot_id, number)
+            log.info(
+                "%s: stopped (zero command sent at tick %d); dropped %s; odometry jumps %d, "
+                "outliers rejected %d",
+                self._cfg.robot_id, number, dict(sorted(self.problems.counts.items())),
+                self.core.odometry_jumps, self.core.rejected,
+            )  # fmt: skip
         finally:
+            for query in self._mail.drain(_QUERIES):
+                query.drop()
             for declared in reversed(self._declared):
                 declared.undeclare()
             self._declared.clear()

@@ -16,7 +16,9 @@ import zenoh
 from conga import keys
 from conga.control import Command, Limits, saturate
 from conga.messages import Odometry, Status, VelocityCommand
-from services.common.bus import RateLimitedLog, decoding_callback, in_link_order
+from services.common.bus import RateLimitedLog, TickOrder, decoding_callback, in_link_order
+
+_ODOMETRY_BYTES = 4096
 
 
 class Driver(Protocol):
@@ -50,7 +52,11 @@ DriverFactory = Callable[[zenoh.Session, DriverSettings, RateLimitedLog], Driver
 
 
 class SimDriver:
-    """Publishes VelocityCommand on ``keys.command``; keeps the latest Odometry of ``keys.odom``."""
+    """Publishes VelocityCommand on ``keys.command``; keeps the latest Odometry of ``keys.odom``.
+
+    Odometry of another robot, and odometry not newer than the one held (a replay or duplicate),
+    is dropped and counted (kinds "unknown_robot", "old_odometry").
+    """
 
     def __init__(
         self, session: zenoh.Session, settings: DriverSettings, problems: RateLimitedLog
@@ -59,13 +65,16 @@ class SimDriver:
         self._problems = problems
         self._lock = threading.Lock()
         self._odom: Odometry | None = None
+        self._order = TickOrder()
         self._seq = 0
         fleet, rid = settings.fleet, settings.robot_id
         self._pub = session.declare_publisher(keys.command(fleet, rid))
         # In link order, like the agent's Tick subscriber: a tick's odometry arrives before it.
         self._sub = session.declare_subscriber(
             keys.odom(fleet, rid),
-            in_link_order(decoding_callback(Odometry, self._on_odom, problems)),
+            in_link_order(
+                decoding_callback(Odometry, self._on_odom, problems, max_bytes=_ODOMETRY_BYTES)
+            ),
         )
         self._closed = False
 
@@ -76,6 +85,11 @@ class SimDriver:
             )
             return
         with self._lock:
+            if not self._order.accept(msg.tick):
+                self._problems.warning(
+                    "old_odometry", "dropped odometry of tick %d on %s's key", msg.tick, self._id
+                )
+                return
             self._odom = msg
 
     @property

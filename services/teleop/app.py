@@ -5,6 +5,7 @@ Both modes publish the same TeleopCommand messages on ``keys.teleop`` (source "s
 (so a late subscriber still finds it); the keyboard also ends on its quit key (exit 0: the launcher
 then ends the run). close() publishes a "stop" so the fleet halts. A Zenoh publisher with no
 matching subscriber drops what it is given, so commands are held, in order, until one matches.
+Bad ticks (garbage, oversized, replayed or duplicated ones) are dropped and counted.
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ import zenoh
 from conga import keys
 from conga.messages import TeleopCommand, TeleopKind, Tick
 from conga.telemetry import Telemetry
-from services.common.bus import Mailbox, RateLimitedLog, decoding_callback
+from services.common.bus import Mailbox, RateLimitedLog, TickOrder, decoding_callback
 from services.common.runner import ServiceArgs, common_parser, run_service
 from services.teleop.keyboard import KeyBindings, KeyboardError, KeyboardReader, KeyboardSource
 from services.teleop.script import Planned, ScriptPlayer, ScriptSource
@@ -29,6 +30,7 @@ from services.teleop.script import Planned, ScriptPlayer, ScriptSource
 log = logging.getLogger(__name__)
 
 PROCESS = "teleop"
+_TICK_BYTES = 4096
 
 
 class Source(Protocol):
@@ -63,6 +65,7 @@ class TeleopLoop:
         self._source = source
         self.problems = problems or RateLimitedLog(log)
         self._mail = Mailbox()
+        self._ticks = TickOrder()
         self._version = 0
         self._declared: list[Any] = []
         self._pub: Any = None
@@ -72,16 +75,21 @@ class TeleopLoop:
         self._closed = False
 
     def start(self) -> None:
-        mail = self._mail
         self._declared.append(
             self._session.declare_subscriber(
                 keys.tick(self._fleet),
-                decoding_callback(Tick, lambda m: mail.put_latest("tick", m), self.problems),
+                decoding_callback(Tick, self._on_tick, self.problems, max_bytes=_TICK_BYTES),
             )
         )
         self._pub = self._session.declare_publisher(keys.teleop(self._fleet))
         self._source.start()
         log.info("teleop: %s mode on %s", self._source.name, keys.teleop(self._fleet))
+
+    def _on_tick(self, msg: Tick) -> None:
+        if self._ticks.accept(msg.tick):
+            self._mail.put_latest("tick", msg)
+        else:
+            self.problems.warning("old_tick", "dropped tick %d (not newer)", msg.tick)
 
     def now_ns(self) -> int | None:
         tick: Tick | None = self._mail.latest("tick")
@@ -137,6 +145,7 @@ class TeleopLoop:
                         declared.undeclare()
                 self._declared.clear()
                 self._pub = None
+                log.info("teleop closed; dropped %s", dict(sorted(self.problems.counts.items())))
 
     def _stop_ns(self) -> int:
         now_ns = self.now_ns()

@@ -17,17 +17,20 @@ key                          publisher    subscribers                rate       
 ``robot/<robot>/reference``  coordinator  robot_agent <robot>        per pose   Reference
 ``robot/<robot>/cmd_vel``    robot_agent  mocap_sim (actuator)       per pose   VelocityCommand
 ``robot/<robot>/status``     robot_agent  coordinator, telemetry     ~10 Hz     AgentStatus
-``teleop/cmd``               teleop       coordinator                on input   TeleopCommand
+``robot/<robot>/state``      robot_agent  coordinator (restart)      queryable  (see below)
+``teleop/cmd``               teleop       coordinator, robot_agent   on input   TeleopCommand
 ``path``                     coordinator  all (display, restart)     on replan  PathMessage
 ``roster``                   coordinator  all                        on change  Roster
-``faults``                   injector     telemetry (the recording)  on event   FaultEvent
+``faults``                   injector     mocap_sim, the recording   on event   FaultEvent
 ``alive/agent/<robot>``      robot_agent  coordinator, mocap_sim     token      (none)
 ``alive/coordinator``        coordinator  mocap_sim, robot_agent     token      (none)
 ===========================  ===========  =========================  =========  ===============
 
 The truth key carries simulated ground truth for the recording and the report; controllers must
 never subscribe to it. ``alive/agent/<robot>`` is a liveliness token, not a publication: the
-coordinator watches :func:`all_alive` to notice agents joining and leaving.
+coordinator watches :func:`all_alive` to notice agents joining and leaving. ``robot/<robot>/state``
+is a queryable, not a publication: each agent answers it with its AgentStatus, last Reference,
+PathMessage and Roster (the contract is in ``services/robot_agent/state.py``).
 """
 
 from __future__ import annotations
@@ -53,6 +56,7 @@ _PER_ROBOT = {
     "command": "robot/{robot}/cmd_vel",
     "agent_status": "robot/{robot}/status",
     "agent_alive": "alive/agent/{robot}",
+    "agent_state": "robot/{robot}/state",
 }
 
 
@@ -113,6 +117,11 @@ def agent_status(fleet: str, robot: str) -> str:
 def agent_alive(fleet: str, robot: str) -> str:
     """Liveliness token key of one robot's agent."""
     return _robot_key("agent_alive", fleet, robot)
+
+
+def agent_state(fleet: str, robot: str) -> str:
+    """Queryable of one robot's agent: its state for a restarted coordinator."""
+    return _robot_key("agent_state", fleet, robot)
 
 
 def coordinator_alive(fleet: str) -> str:
@@ -178,6 +187,11 @@ def all_status(fleet: str) -> str:
 def all_alive(fleet: str) -> str:
     """Wildcard over :func:`agent_alive` for every robot (a liveliness subscription)."""
     return _robot_wildcard("agent_alive", fleet)
+
+
+def all_agent_state(fleet: str) -> str:
+    """Wildcard over :func:`agent_state` for every robot (a query selector)."""
+    return _robot_wildcard("agent_state", fleet)
 
 
 def everything(fleet: str) -> str:

@@ -282,6 +282,39 @@ def test_script_loop_follows_ticks_and_stops_on_close(tmp_path: Path) -> None:
     assert sum(text.startswith("sent ") for text in events) == 4
 
 
+def test_replayed_and_garbage_ticks_do_not_move_the_clock(tmp_path: Path) -> None:
+    """Teleop stamps keyboard commands with the latest tick: replays must not turn it back."""
+    port = free_ports(1)[0]
+    fleet = f"t{port}"
+    with (
+        open_session(BusConfig(listen=(endpoint(port),))) as bus,
+        open_session(BusConfig(connect=(endpoint(port),))) as teleop_session,
+    ):
+        telemetry = Telemetry(run_id="test", process="teleop", rrd_path=None)
+        loop = TeleopLoop(
+            session=teleop_session, fleet=fleet, telemetry=telemetry,
+            source=ScriptSource(ScriptPlayer([])),
+        )  # fmt: skip
+        loop.start()
+        try:
+            pub = bus.declare_publisher(keys.tick(fleet))
+            wait_for(lambda: pub.matching_status.matching)
+
+            def tick(k: int) -> bytes:
+                return Tick(seq=k, stamp_ns=k * DT_NS, tick=k, dt_ns=DT_NS).encode()
+
+            pub.put(tick(50))
+            wait_for(lambda: loop.now_ns() == 50 * DT_NS, step=lambda: loop.step(0.01))
+            for payload in (tick(12), tick(50), b"\x93junk", tick(49)):
+                pub.put(payload)
+            pub.put(tick(51))
+            wait_for(lambda: loop.now_ns() == 51 * DT_NS, step=lambda: loop.step(0.01))
+            assert loop.problems.counts == {"old_tick": 3, "decode": 1}
+        finally:
+            loop.close()
+            telemetry.close()
+
+
 def test_keyboard_process_restores_the_terminal_on_sigterm(tmp_path: Path) -> None:
     """The real conga-teleop --keyboard on a pty: a key goes out; SIGTERM restores and stops."""
     hub, own = free_ports(2)
