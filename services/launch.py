@@ -44,9 +44,10 @@ from services.report import ReportError, format_table, report
 
 log = logging.getLogger("conga.launch")
 
-STOP_GRACE_S = 5.0
+# Generous: on a loaded 2-core machine a Python child can take several seconds to flush and exit.
+STOP_GRACE_S = 15.0
 # Agents advertise a short lease so a hung (not killed) agent drops out of the roster quickly.
-AGENT_LEASE_MS = 250
+AGENT_LEASE_MS = 500
 
 
 @dataclass

@@ -1,23 +1,34 @@
 """The coordinator's logic without Zenoh: the shared path, the roster, reference propagation, the
-teleop queue and the estop latch.
+teleop queue, the estop latch, and the fault handling (membership, obstacles, detours, restart).
 
-The loop feeds it decoded messages (``on_pose``, ``on_teleop``) and, on every ``Tick``, calls
-``on_tick``, which returns everything to publish and log for that tick (:class:`TickOutput`). All
-times are simulation time taken from message stamps, so a lockstep run is deterministic.
+The loop feeds it decoded messages (``on_pose``, ``on_teleop``, ``on_alive``) and, on every
+``Tick``, calls ``on_tick``, which returns everything to publish and log for that tick
+(:class:`TickOutput`). All times are simulation time taken from message stamps, so a lockstep run
+is deterministic.
 
 Per tick, in this order: apply the teleop commands that are due (stamp <= tick stamp, in arrival
-order), project every robot's latest measured pose onto the path, propagate the references (or hold
-them under estop), keep road ahead of the leader's reference, prune segments far behind the tail.
+order); project every robot's latest measured pose onto the path; take over a restored state
+(first tick after a restart, :mod:`.restore`); membership (liveliness changes, pose timeout, stuck:
+:mod:`.membership`), a waiting robot behind the tail joins it; obstacles (a lost robot in the way:
+detour spliced in, or the robots behind capped: :mod:`.obstacles`); propagate the references (or
+hold them under estop); joining robots that hold their place become followers; keep road ahead of
+the leader's reference; prune segments far behind the tail. Robots out of the line whose agent is
+alive get a ``hold`` reference at the pose where they left it, so they stay put.
+
+Every line change goes through :meth:`CoordinatorCore.set_order` (references follow the new
+spacing at a bounded rate, :func:`conga.propagation.reorder`) and is logged as a JSON ``roster``
+event ``{"order", "leader", "states", "reason", "robot"}``.
 """
 
 from __future__ import annotations
 
+import json
 import logging
 import math
 from collections import deque
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, replace
-from typing import Any, cast
+from typing import Any
 
 import numpy as np
 
@@ -34,82 +45,37 @@ from conga.messages import (
 )
 from conga.path import Path, PathError
 from conga.propagation import (
-    Mode,
-    PropagationConfig,
     PropagationState,
     RobotReference,
     initial_state,
     propagate,
     reorder,
+    shifted,
 )
-from conga.replan import Method, extend, extend_straight
+from conga.replan import extend, extend_straight
 from conga.scenario import Scenario, initial_path
+from services.coordinator import membership as mb
+from services.coordinator.config import CoordinatorConfig, CoordinatorError
+from services.coordinator.obstacles import Obstacles
+from services.coordinator.restore import Resume
+
+__all__ = ["CoordinatorConfig", "CoordinatorCore", "CoordinatorError", "Event", "TickOutput"]
 
 log = logging.getLogger(__name__)
 
 _NS_PER_S = 1_000_000_000
 _MAX_DISPLAY_SAMPLES = 2000
 _MAX_STRAIGHT_EXTENSIONS = 16  # per tick; one is enough unless goal_m < keep_ahead_m
-
-
-class CoordinatorError(ValueError):
-    """A coordinator configuration or request that cannot be carried out."""
-
-
-@dataclass(frozen=True, kw_only=True)
-class CoordinatorConfig:
-    """Everything the coordinator needs from the scenario, plus its own tuning."""
-
-    robot_ids: tuple[str, ...]
-    propagation: PropagationConfig
-    speed_mps: float
-    replan: Method = "bspline"
-    goal_m: float = 2.0
-    bend_m: float = 1.0
-    keep_ahead_m: float = 1.0
-    prune_behind_m: float = 2.0
-    window_m: float = 0.5
-    republish_s: float = 1.0
-    sample_step_m: float = 0.05
-
-    def __post_init__(self) -> None:
-        if not self.robot_ids:
-            raise CoordinatorError("robot_ids: need at least one robot (the first one leads)")
-        if len(set(self.robot_ids)) != len(self.robot_ids):
-            raise CoordinatorError(f"robot_ids: duplicates in {list(self.robot_ids)}")
-        if not (math.isfinite(self.speed_mps) and self.speed_mps >= 0.0):
-            raise CoordinatorError(f"speed_mps: must be finite and >= 0, got {self.speed_mps}")
-        for name in (
-            "goal_m",
-            "bend_m",
-            "keep_ahead_m",
-            "prune_behind_m",
-            "window_m",
-            "republish_s",
-            "sample_step_m",
-        ):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value > 0.0):
-                raise CoordinatorError(f"{name}: must be positive and finite, got {value}")
-        if self.bend_m > self.goal_m:
-            raise CoordinatorError(f"bend_m: must be <= goal_m ({self.goal_m}), got {self.bend_m}")
-
-    @classmethod
-    def from_scenario(cls, scenario: Scenario) -> CoordinatorConfig:
-        fleet = scenario.fleet
-        return cls(
-            robot_ids=scenario.robot_ids,
-            propagation=PropagationConfig(
-                spacing_m=fleet.spacing_m,
-                mode=cast(Mode, fleet.propagation),
-                d_min_m=fleet.d_min_m,
-                lead_max_m=fleet.lead_max_m,
-            ),
-            speed_mps=fleet.speed_mps,
-            replan=cast(Method, scenario.path.replan),
-            goal_m=scenario.path.goal_m,
-            bend_m=scenario.path.bend_m,
-        )
+_EMPTY = PropagationState(order=(), s_ref_m=(), offset_m=(), u_ref_mps=())
+_JOIN_BEHIND_M = 0.05  # a waiting robot joins once this far behind the tail's guard distance
+_START = "start"
+_HISTORY_POSES = 128
+_VELOCITY_WINDOW_NS = 300_000_000
+_MAX_COAST_MPS = 0.3  # a lost robot's velocity estimate is clipped to this (noisy localisation)
+_MEDIAN_POSES = 15
+_CLOSE_LOOKAHEAD_M = 0.5  # offsets stop slewing when the path this far ahead bends tightly
+_CLOSE_MARGIN_MPS = 0.005
+_RESTORED = "restored"
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -127,6 +93,7 @@ class TickOutput:
     tick: int
     stamp_ns: int
     references: tuple[Reference, ...]
+    """The line's references (leader first), then ``hold`` ones for live robots out of it."""
     path: PathMessage | None
     """The path to publish this tick (it changed, or the periodic republish is due)."""
     path_changed: bool
@@ -142,7 +109,7 @@ class TickOutput:
 
 
 class CoordinatorCore:
-    """Path, roster, propagation state, V_cmd, teleop queue and estop latch of one fleet."""
+    """Path, roster, propagation state, V_cmd, teleop queue, estop latch and faults of one fleet."""
 
     def __init__(self, cfg: CoordinatorConfig, path: Path, s_leader_m: float) -> None:
         self.cfg = cfg
@@ -151,9 +118,10 @@ class CoordinatorCore:
         self._path_cache: dict[str, Any] = {}
         self._known = frozenset(cfg.robot_ids)
         start = initial_state(cfg.robot_ids, s_leader_m, cfg.propagation)
-        self._prop = PropagationState(order=(), s_ref_m=(), offset_m=(), u_ref_mps=())
+        self._prop = _EMPTY
         self._s_meas: dict[str, float] = dict(zip(start.order, start.s_ref_m, strict=True))
         self._poses: dict[str, Pose] = {}
+        self._history: dict[str, deque[Pose]] = {}
         self._order: tuple[str, ...] = ()
         self._states: dict[str, RobotState] = {}
         self._speed_mps = cfg.speed_mps
@@ -161,6 +129,7 @@ class CoordinatorCore:
         self._estop = False
         self._queue: deque[TeleopCommand] = deque()
         self._last_tick: int | None = None
+        self._first_stamp_ns: int | None = None
         self._now_ns = 0
         self._dropped: dict[str, int] = {}
         self._ref_seq: dict[str, int] = {}
@@ -171,7 +140,23 @@ class CoordinatorCore:
         self._path_sent_ns: int | None = None
         self._roster_sent_ns: int | None = None
         self._events: list[Event] = []
-        self.set_order(cfg.robot_ids)
+        # --- membership and faults ---
+        self._alive: dict[str, bool] = {}
+        self._alive_events: list[tuple[str, bool]] = []
+        self._lost_reason: dict[str, str] = {}
+        self._waiting: set[str] = set()
+        self._joining: set[str] = set()
+        self._hold_pose: dict[str, tuple[float, float, float]] = {}
+        self._stuck = mb.StuckWatch(
+            move_m=cfg.stuck_move_m, stuck_ns=round(cfg.stuck_s * _NS_PER_S)
+        )
+        self._obstacles = Obstacles(cfg)
+        self._capped: frozenset[str] = frozenset()
+        self._on_reference_since: dict[str, int] = {}
+        self._resume: Resume | None = None
+        self._order = tuple(cfg.robot_ids)
+        self._prop = reorder(_EMPTY, self._order, self._s_meas)
+        self._update_states(mb.RosterChange(reason=_START), force=True)
 
     @classmethod
     def from_scenario(
@@ -179,6 +164,29 @@ class CoordinatorCore:
     ) -> CoordinatorCore:
         path, s_leader = initial_path(scenario)
         return cls(cfg or CoordinatorConfig.from_scenario(scenario), path, s_leader)
+
+    @classmethod
+    def resumed(cls, cfg: CoordinatorConfig, resume: Resume) -> CoordinatorCore:
+        """A core that takes over a running fleet (see :mod:`.restore`); it publishes nothing
+        new until its first tick, where every reference continues from the stored one."""
+        core = cls(cfg, resume.path, resume.path.s_start_m)
+        core._events.clear()
+        core._path_id = resume.path_id
+        core._path_seq = resume.path_seq
+        core._roster_seq = resume.roster_seq
+        core._ref_seq = dict(resume.reference_seq)
+        core._estop = resume.estop
+        core._stopped = resume.stopped
+        if resume.speed_mps is not None:
+            core._speed_mps = resume.speed_mps
+        core._s_meas = {rid: ref.s_m for rid, ref in resume.references.items()}
+        core._order = resume.order
+        core._waiting = set(resume.waiting)
+        core._joining = set(resume.joining)
+        core._lost_reason = {rid: _RESTORED for rid in cfg.robot_ids if rid not in resume.order}
+        core._resume = resume
+        core._prop = _EMPTY
+        return core
 
     # --- read-only views -------------------------------------------------------------------------
 
@@ -193,6 +201,10 @@ class CoordinatorCore:
     @property
     def order(self) -> tuple[str, ...]:
         return self._order
+
+    @property
+    def states(self) -> Mapping[str, RobotState]:
+        return dict(self._states)
 
     @property
     def v_cmd_mps(self) -> float:
@@ -211,6 +223,14 @@ class CoordinatorCore:
         return dict(zip(self._prop.order, self._prop.s_ref_m, strict=True))
 
     @property
+    def propagation_state(self) -> PropagationState:
+        return self._prop
+
+    @property
+    def obstacles(self) -> Obstacles:
+        return self._obstacles
+
+    @property
     def dropped(self) -> Mapping[str, int]:
         """Inputs dropped so far, by reason (unknown_robot, old_pose, old_tick, replan_failed)."""
         return dict(self._dropped)
@@ -221,38 +241,183 @@ class CoordinatorCore:
 
     # --- membership --------------------------------------------------------------------------------
 
-    def set_order(self, order: Sequence[str]) -> None:
-        """The one place the line order changes (start-up now; liveliness later).
+    def set_order(self, order: Sequence[str], change: mb.RosterChange | None = None) -> None:
+        """The one place the line order changes (start-up, losses, joins, restore).
 
         References of robots that stay do not jump (:func:`conga.propagation.reorder`); robots of
-        the scenario that are not in ``order`` are marked lost.
+        the scenario that are not in ``order`` are lost (or waiting to rejoin).
         """
         ids = tuple(order)
         unknown = [rid for rid in ids if rid not in self._known]
         if unknown:
             known = ", ".join(self.cfg.robot_ids)
             raise CoordinatorError(f"robot ids {unknown} are not in the scenario; known: {known}")
-        if ids == self._order:
-            return
-        try:
-            self._prop = reorder(self._prop, ids, self._s_meas)
-        except ValueError as exc:
-            raise CoordinatorError(f"cannot reorder to {list(ids)}: {exc}") from exc
-        self._order = ids
-        self._update_states()
+        changed = ids != self._order
+        if changed:
+            try:
+                self._prop = reorder(self._prop, ids, self._s_meas)
+            except ValueError as exc:
+                raise CoordinatorError(f"cannot reorder to {list(ids)}: {exc}") from exc
+            self._order = ids
+        self._update_states(change or mb.RosterChange(reason="order"), force=changed)
 
-    def _update_states(self) -> None:
-        states: dict[str, RobotState] = {rid: RobotState.LOST for rid in self.cfg.robot_ids}
-        for i, rid in enumerate(self._order):
-            if self._estop:
-                states[rid] = RobotState.HOLD
-            else:
-                states[rid] = RobotState.LEADER if i == 0 else RobotState.FOLLOWER
-        if states != self._states:
+    def on_alive(self, robot_id: str, alive: bool) -> bool:
+        """An agent's liveliness token appeared (True) or went (False); applied at the next tick."""
+        if robot_id not in self._known:
+            self._drop("unknown_robot")
+            return False
+        self._alive_events.append((robot_id, alive))
+        return True
+
+    def _update_states(self, change: mb.RosterChange, *, force: bool = False) -> None:
+        states = mb.states_of(
+            self.cfg.robot_ids,
+            self._order,
+            waiting=self._waiting,
+            joining=self._joining,
+            estop=self._estop,
+        )
+        if states != self._states or force:
             self._states = states
             self._roster_dirty = True
-            text = " ".join(f"{rid}:{states[rid]}" for rid in self._order) or "empty"
-            self._events.append(Event(category="roster", text=text))
+            self._events.append(
+                Event(category="roster", text=mb.roster_event(self._order, states, change))
+            )
+
+    def _lose(self, robot_id: str, reason: str) -> None:
+        """Out of the line, and an obstacle where its last pose says it is (rolling to a stop)."""
+        self._lost_reason[robot_id] = reason
+        self._joining.discard(robot_id)
+        self._waiting.discard(robot_id)
+        self._stuck.forget(robot_id)
+        pose = self._poses.get(robot_id)
+        if pose is not None:
+            self._hold_pose[robot_id] = (pose.x_m, pose.y_m, pose.theta_rad)
+            if robot_id not in self._obstacles:
+                self._obstacles.add(robot_id, *self._motion(robot_id))
+        log.warning("robot %s lost (%s)", robot_id, reason)
+        order = tuple(rid for rid in self._order if rid != robot_id)
+        self.set_order(order, mb.RosterChange(reason=reason, robot=robot_id))
+
+    def _motion(self, robot_id: str) -> tuple[tuple[float, float], tuple[float, float]]:
+        """Position now and velocity: a least-squares line through the last
+        ``_VELOCITY_WINDOW_S`` of poses (two poses one tick apart would turn 1 mm of noise into
+        0.2 m/s). Too few poses: the latest one, at rest."""
+        hist = self._history[robot_id]
+        newest = hist[-1]
+        recent = [p for p in hist if newest.stamp_ns - p.stamp_ns <= _VELOCITY_WINDOW_NS]
+        t = np.array([(p.stamp_ns - newest.stamp_ns) / _NS_PER_S for p in recent])
+        if len(recent) < 3 or float(t[-1] - t[0]) < 0.5e-9 * _VELOCITY_WINDOW_NS:
+            return (newest.x_m, newest.y_m), (0.0, 0.0)
+        xy = np.array([(p.x_m, p.y_m) for p in recent])
+        tc = t - t.mean()
+        v = (tc @ (xy - xy.mean(axis=0))) / float(tc @ tc)
+        at = xy.mean(axis=0) - t.mean() * v  # the line at t = 0 (the newest stamp)
+        speed = float(np.hypot(*v))
+        if speed > _MAX_COAST_MPS:
+            v *= _MAX_COAST_MPS / speed
+        return (float(at[0]), float(at[1])), (float(v[0]), float(v[1]))
+
+    def _median_xy(self, robot_id: str) -> tuple[float, float]:
+        """Where a standing robot is: the median of its last poses (robust to an outlier)."""
+        hist = list(self._history[robot_id])[-_MEDIAN_POSES:]
+        xy = np.median(np.array([(p.x_m, p.y_m) for p in hist]), axis=0)
+        return (float(xy[0]), float(xy[1]))
+
+    def _back(self, robot_id: str, reason: str) -> None:
+        """A lost robot is usable again: it waits (an obstacle, holding still) to join the tail."""
+        self._waiting.add(robot_id)
+        pose = self._poses.get(robot_id)
+        if pose is not None:
+            self._hold_pose[robot_id] = (pose.x_m, pose.y_m, pose.theta_rad)
+            if robot_id not in self._obstacles:
+                self._obstacles.add(robot_id, (pose.x_m, pose.y_m))
+        self._update_states(mb.RosterChange(reason=reason, robot=robot_id))
+
+    def _membership(self) -> None:
+        events, self._alive_events = self._alive_events, []
+        for rid, alive in events:
+            was = self._alive.get(rid)
+            self._alive[rid] = alive
+            if not alive and rid in self._order:
+                self._lose(rid, mb.LIVELINESS)
+            elif not alive and rid in self._waiting:
+                self._waiting.discard(rid)
+                self._lost_reason[rid] = mb.LIVELINESS
+                self._update_states(mb.RosterChange(reason=mb.LIVELINESS, robot=rid))
+            elif alive and was is False and rid not in self._order and rid not in self._waiting:
+                self._back(rid, mb.RESTARTED)
+        now = self._now_ns
+        timeout_ns = round(self.cfg.pose_timeout_s * _NS_PER_S)
+        for rid in self._order:
+            pose = self._poses.get(rid)
+            seen_ns = pose.stamp_ns if pose is not None else self._first_stamp_ns or 0
+            if now - seen_ns > timeout_ns:
+                self._lose(rid, mb.POSE_TIMEOUT)
+        self._watch_stuck()
+        for rid, reason in list(self._lost_reason.items()):
+            pose = self._poses.get(rid)
+            back = reason == mb.POSE_TIMEOUT and rid not in self._order
+            back = back and rid not in self._waiting and self._alive.get(rid) is not False
+            if back and pose is not None and now - pose.stamp_ns <= timeout_ns:
+                self._back(rid, mb.POSE_BACK)
+
+    def _watch_stuck(self) -> None:
+        refs = self.s_reference_m
+        for i, rid in enumerate(self._order):
+            pose = self._poses.get(rid)
+            if pose is None or rid not in refs:
+                continue
+            if self._estop:
+                asked = False
+            elif i == 0:
+                asked = self.v_cmd_mps > 0.0 and rid not in self._capped
+            else:
+                asked = refs[rid] - self._s_meas[rid] > self.cfg.stuck_lead_m
+            if self._stuck.update(rid, pose.x_m, pose.y_m, asked=asked, now_ns=self._now_ns):
+                self._lose(rid, mb.STUCK)
+
+    def _admit_waiting(self) -> None:
+        """A waiting robot joins at the tail once the whole line has passed it."""
+        guard = self.cfg.propagation.guard_m + self.cfg.propagation.guard_margin_m
+        for rid in sorted(self._waiting, key=self.cfg.robot_ids.index):
+            if rid not in self._poses:
+                continue
+            if self._order:
+                tail = self._order[-1]
+                if self._s_meas[rid] > self._s_meas[tail] - guard - _JOIN_BEHIND_M:
+                    continue
+                # Beside a detour arc length understates distance: be clear on the ground too.
+                me, them = self._poses[rid], self._poses.get(tail)
+                if them is not None and math.hypot(me.x_m - them.x_m, me.y_m - them.y_m) < guard:
+                    continue
+            self._waiting.discard(rid)
+            self._lost_reason.pop(rid, None)
+            self._obstacles.remove(rid)
+            self._hold_pose.pop(rid, None)
+            if self._order:
+                self._joining.add(rid)
+            self.set_order((*self._order, rid), mb.RosterChange(reason=mb.JOINED, robot=rid))
+
+    def _settle_joining(self, refs: Sequence[RobotReference]) -> None:
+        """A joining robot is a follower once on its reference (``join_tol_m``) for
+        ``join_hold_s``; the spacing may still be closing then (it follows while it closes)."""
+        hold_ns = round(self.cfg.join_hold_s * _NS_PER_S)
+        for i, rid in enumerate(self._prop.order):
+            if rid not in self._joining:
+                continue
+            pose, ref = self._poses.get(rid), refs[i]
+            near = pose is not None and (
+                math.hypot(pose.x_m - ref.x_m, pose.y_m - ref.y_m) < self.cfg.join_tol_m
+            )
+            if not near:
+                self._on_reference_since.pop(rid, None)
+                continue
+            since = self._on_reference_since.setdefault(rid, self._now_ns)
+            if self._now_ns - since >= hold_ns:
+                self._joining.discard(rid)
+                self._on_reference_since.pop(rid, None)
+                self._update_states(mb.RosterChange(reason=mb.SETTLED, robot=rid))
 
     # --- inputs --------------------------------------------------------------------------------
 
@@ -265,6 +430,10 @@ class CoordinatorCore:
         if last is not None and pose.tick < last.tick:
             self._drop("old_pose")
             return False
+        hist = self._history.setdefault(pose.robot_id, deque(maxlen=_HISTORY_POSES))
+        if hist and hist[-1].tick == pose.tick:
+            hist.pop()
+        hist.append(pose)
         self._poses[pose.robot_id] = pose
         return True
 
@@ -281,10 +450,17 @@ class CoordinatorCore:
         dt_s = steps * tick.dt_ns / _NS_PER_S
         self._last_tick = tick.tick
         self._now_ns = tick.stamp_ns
+        if self._first_stamp_ns is None:
+            self._first_stamp_ns = tick.stamp_ns
         path_before = self._path
         self._apply_due_teleop(tick.stamp_ns)
         self._project()
-        refs = self._hold() if self._estop else self._propagate(dt_s)
+        self._take_over()
+        self._membership()
+        self._admit_waiting()
+        caps = self._handle_obstacles(dt_s)
+        refs = self._hold() if self._estop else self._propagate(dt_s, caps)
+        self._settle_joining(refs)
         self._keep_ahead()
         self._prune()
         if self._path is not path_before:
@@ -294,10 +470,11 @@ class CoordinatorCore:
             self._events.append(Event(category="path", text=self._describe_path()))
         events, self._events = tuple(self._events), []
         path_changed, roster_changed = self._path_dirty, self._roster_dirty
+        line = tuple(self._reference(r, tick) for r in refs)
         return TickOutput(
             tick=tick.tick,
             stamp_ns=tick.stamp_ns,
-            references=tuple(self._reference(r, tick) for r in refs),
+            references=line + self._hold_references(tick, start_index=len(line)),
             path=self._path_if_due(tick.stamp_ns),
             path_changed=path_changed,
             roster=self._roster_if_due(tick.stamp_ns),
@@ -362,12 +539,15 @@ class CoordinatorCore:
         due = self._due(self._roster_dirty, self._roster_sent_ns, now_ns)
         return self.roster_message() if due else None
 
+    def _next_seq(self, robot_id: str) -> int:
+        seq = self._ref_seq[robot_id] = self._ref_seq.get(robot_id, 0) + 1
+        return seq
+
     def _reference(self, r: RobotReference, tick: Tick) -> Reference:
-        seq = self._ref_seq[r.robot_id] = self._ref_seq.get(r.robot_id, 0) + 1
         pose = self._poses.get(r.robot_id)
         role = Role.HOLD if self._estop else (Role.LEADER if r.index == 0 else Role.FOLLOWER)
         return Reference(
-            seq=seq,
+            seq=self._next_seq(r.robot_id),
             stamp_ns=tick.stamp_ns,
             robot_id=r.robot_id,
             tick=tick.tick,
@@ -382,6 +562,34 @@ class CoordinatorCore:
             role=role,
             pose_sent_wall_ns=0 if pose is None else pose.sent_wall_ns,
         )
+
+    def _hold_references(self, tick: Tick, *, start_index: int) -> tuple[Reference, ...]:
+        """Live robots out of the line: stay where they left it (indices after the line's)."""
+        out: list[Reference] = []
+        for rid in self.cfg.robot_ids:
+            held = self._hold_pose.get(rid)
+            if rid in self._order or held is None or not self._alive.get(rid, False):
+                continue
+            pose = self._poses.get(rid)
+            out.append(
+                Reference(
+                    seq=self._next_seq(rid),
+                    stamp_ns=tick.stamp_ns,
+                    robot_id=rid,
+                    tick=tick.tick,
+                    s_m=self._s_meas.get(rid, 0.0),
+                    x_m=held[0],
+                    y_m=held[1],
+                    theta_rad=held[2],
+                    u_mps=0.0,
+                    omega_radps=0.0,
+                    kappa_per_m=0.0,
+                    index=start_index + len(out),
+                    role=Role.HOLD,
+                    pose_sent_wall_ns=0 if pose is None else pose.sent_wall_ns,
+                )
+            )
+        return tuple(out)
 
     # --- per-tick steps ----------------------------------------------------------------------------
 
@@ -415,7 +623,7 @@ class CoordinatorCore:
             self._estop = kind is TeleopKind.ESTOP
         self._events.append(Event(category="teleop", text=text))
         if self._estop != estop_before:
-            self._update_states()
+            self._update_states(mb.RosterChange(reason=str(kind)))
 
     def _turn(self, turn_rad: float) -> None:
         s_from = self._prop.s_ref_m[0] if self._order else self._path.s_end_m
@@ -429,18 +637,94 @@ class CoordinatorCore:
         )
 
     def _project(self) -> None:
-        ids = [rid for rid in self._order if rid in self._poses]
-        if not ids:
-            return
-        points = np.array([(self._poses[rid].x_m, self._poses[rid].y_m) for rid in ids])
-        s = self._path.project_many(
-            points,
-            s_guess_m=np.array([self._s_meas[rid] for rid in ids]),
-            window_m=self.cfg.window_m,
-        )
-        self._s_meas.update(zip(ids, (float(v) for v in s), strict=True))
+        """Measured s of the line and of robots waiting to rejoin; lost robots widen obstacles."""
+        wanted = {*self._order, *self._waiting, *(self._resume.order if self._resume else ())}
+        ids = [rid for rid in self.cfg.robot_ids if rid in self._poses and rid in wanted]
+        guessed = [rid for rid in ids if rid in self._s_meas]
+        fresh = [rid for rid in ids if rid not in self._s_meas]
+        for group, window in ((guessed, self.cfg.window_m), (fresh, None)):
+            if not group:
+                continue
+            points = np.array([(self._poses[rid].x_m, self._poses[rid].y_m) for rid in group])
+            guess = None if window is None else np.array([self._s_meas[rid] for rid in group])
+            s = self._path.project_many(points, s_guess_m=guess, window_m=window)
+            self._s_meas.update(zip(group, (float(v) for v in s), strict=True))
+        for rid in self._poses:
+            if rid in self._obstacles:
+                self._obstacles.observe(rid, self._median_xy(rid))
 
-    def _propagate(self, dt_s: float) -> list[RobotReference]:
+    def _take_over(self) -> None:
+        """First tick after a restore: every stored reference is where the line goes on from."""
+        resume, self._resume = self._resume, None
+        if resume is None:
+            return
+        order = tuple(rid for rid in resume.order if rid in self._s_meas)
+        refs = resume.references
+        have = tuple(rid for rid in order if rid in refs)
+        stored = PropagationState(
+            order=have,
+            s_ref_m=tuple(refs[rid].s_m for rid in have),
+            offset_m=tuple(0.0 for _ in have),
+            u_ref_mps=tuple(refs[rid].u_mps for rid in have),
+        )
+        self._prop = reorder(stored, order, self._s_meas)
+        self._order = order
+        self._joining &= set(order)
+        for rid in self.cfg.robot_ids:
+            pose = self._poses.get(rid)
+            if rid in order or pose is None:
+                continue
+            self._hold_pose[rid] = (pose.x_m, pose.y_m, pose.theta_rad)
+            if rid not in self._obstacles:
+                self._obstacles.add(rid, (pose.x_m, pose.y_m))
+        self._update_states(mb.RosterChange(reason=_RESTORED), force=True)
+
+    def _handle_obstacles(self, dt_s: float) -> Mapping[str, float]:
+        if not len(self._obstacles) or not self._order:
+            self._capped = frozenset()
+            return {}
+        result = self._obstacles.step(
+            self._path,
+            order=self._order,
+            s_meas=self._s_meas,
+            s_ref=self.s_reference_m,
+            advance_m=self.v_cmd_mps * dt_s,
+            guard_m=self.cfg.propagation.guard_m + self.cfg.propagation.guard_margin_m,
+            now_ns=self._now_ns,
+        )
+        self._path = result.path
+        for det in result.splices:
+            self._prop = shifted(self._prop, det.s_end_old_m, det.shift_m)
+            log.info(
+                "detour spliced: s %.3f..%.3f (+%.3f m), clearance %.3f m, peak curvature %.2f/m",
+                det.s_start_m,
+                det.s_end_old_m,
+                det.shift_m,
+                det.min_clearance_m,
+                det.max_curvature_per_m,
+            )
+        for ev in result.events:
+            text = json.dumps(
+                {"robot": ev.robot_id, "x_m": ev.x_m, "y_m": ev.y_m, "action": ev.action}
+            )
+            self._events.append(Event(category="obstacle", text=text))
+        self._capped = frozenset(result.caps_m)
+        return result.caps_m
+
+    def _propagate(self, dt_s: float, caps: Mapping[str, float]) -> list[RobotReference]:
+        # A joining robot keeps the gap it joined with (it first has to get onto the path at its
+        # own pace); it closes up to its place in the line only once it follows. Elsewhere a
+        # gap closes only as fast as the path just ahead lets the robot go faster than V_cmd
+        # (a TurtleBot3's wheel limit: u <= 0.22 / (1 + 0.08 |kappa|)), else it falls behind.
+        spacing, targets = self.cfg.propagation.spacing_m, {}
+        for i, (rid, off, rate) in enumerate(
+            zip(self._prop.order, self._prop.offset_m, self._closing_rates(), strict=True)
+        ):
+            if rid in self._joining:
+                targets[rid] = off
+            elif rate < self.cfg.propagation.spacing_rate_mps:
+                step = rate * dt_s
+                targets[rid] = off + float(np.clip(i * spacing - off, -step, step))
         self._prop, refs = propagate(
             self._prop,
             self._path,
@@ -448,8 +732,24 @@ class CoordinatorCore:
             v_cmd_mps=self.v_cmd_mps,
             dt_s=dt_s,
             cfg=self.cfg.propagation,
+            caps_m=caps or None,
+            offset_targets_m=targets or None,
         )
         return refs
+
+    def _closing_rates(self) -> list[float]:
+        """Per robot of the line: how fast (above V_cmd) it can close a gap on the path ahead."""
+        order = self._prop.order
+        if not order:
+            return []
+        ahead = np.linspace(0.0, _CLOSE_LOOKAHEAD_M, 11)
+        s = np.array(self._prop.s_ref_m)[:, None] + ahead[None, :]
+        kappa = np.max(np.abs(self._path.curvature(s)), axis=1)
+        v = self.v_cmd_mps + _CLOSE_MARGIN_MPS
+        return [
+            max(0.0, self.cfg.speed_limit_mps(rid, float(k)) - v)
+            for rid, k in zip(order, kappa, strict=True)
+        ]
 
     def _hold(self) -> list[RobotReference]:
         """Estop: every reference at the robot's measured s, at rest.

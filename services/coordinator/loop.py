@@ -2,14 +2,22 @@
 
 Callbacks only decode and hand messages to the :class:`Mailbox`: poses and ticks share one FIFO,
 filled on zenoh's receiving thread (:func:`~services.common.bus.in_link_order`), so the loop sees
-them in the order mocap_sim published them (a tick's poses before its ``Tick``); teleop commands
-have their own FIFO. Every put and every telemetry call happens in
-``step`` on the loop thread.
+them in the order mocap_sim published them (a tick's poses before its ``Tick``); agents' liveliness
+changes (``keys.all_alive``, with history) go into the same FIFO; teleop commands have their own
+FIFO. Every put and every telemetry call happens in ``step`` on the loop thread.
+
+Start-up doubles as restart: before it subscribes to poses and ticks, ``start`` asks every agent
+for its state (:func:`services.robot_agent.state.query_agents`, bounded by ``restore_timeout_s``).
+If an agent holds a path, the fleet is already running and the coordinator takes it over
+(:mod:`.restore`); otherwise it starts the scenario's line. Its liveliness token comes last, so
+agents and mocap_sim only count on it once it can answer.
 """
 
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 import zenoh
@@ -20,6 +28,8 @@ from conga.telemetry import Telemetry
 from services.common.bus import Mailbox, RateLimitedLog, decoding_callback, in_link_order
 from services.common.runner import ServiceArgs
 from services.coordinator.core import CoordinatorCore, TickOutput
+from services.coordinator.restore import from_snapshots
+from services.robot_agent.state import AgentSnapshot, query_agents
 
 log = logging.getLogger(__name__)
 
@@ -28,14 +38,33 @@ _TELEOP = "teleop"
 # Deep enough for seconds of a stalled loop; a teleop command must never be pushed out.
 _FIFO_DEPTH = 65536
 
+Query = Callable[[zenoh.Session, str, float], dict[str, AgentSnapshot]]
+
+
+@dataclass(frozen=True)
+class _Alive:
+    """An agent's liveliness token appeared or went (from the liveliness subscriber)."""
+
+    robot_id: str
+    alive: bool
+
 
 class CoordinatorLoop:
     """The Service (start / step / close) of the coordinator."""
 
     def __init__(
-        self, *, core: CoordinatorCore, session: zenoh.Session, telemetry: Telemetry, fleet: str
+        self,
+        *,
+        core: CoordinatorCore,
+        session: zenoh.Session,
+        telemetry: Telemetry,
+        fleet: str,
+        query: Query = query_agents,
     ) -> None:
         self.core = core
+        self.restored = False
+        """Whether start() took over a running fleet (agents held a path)."""
+        self._query = query
         self._session = session
         self._telemetry = telemetry
         self._fleet = keys.check_id(fleet, "fleet id")
@@ -61,10 +90,19 @@ class CoordinatorLoop:
 
     def start(self) -> None:
         s, f = self._session, self._fleet
+        self._declared.append(
+            s.liveliness().declare_subscriber(keys.all_alive(f), self._on_alive, history=True)
+        )
+        self._restore()
+        # BLOCK, not the default DROP: under CPU load a dropped reference stalls that robot's agent
+        # (and the lockstep clock with it) for its reference_wait_s; a put that waits costs less.
+        block = zenoh.CongestionControl.BLOCK
         for rid in self.core.cfg.robot_ids:
-            self._reference_pubs[rid] = s.declare_publisher(keys.reference(f, rid), express=True)
-        self._path_pub = s.declare_publisher(keys.path(f))
-        self._roster_pub = s.declare_publisher(keys.roster(f))
+            self._reference_pubs[rid] = s.declare_publisher(
+                keys.reference(f, rid), express=True, congestion_control=block
+            )
+        self._path_pub = s.declare_publisher(keys.path(f), congestion_control=block)
+        self._roster_pub = s.declare_publisher(keys.roster(f), congestion_control=block)
         inbox, problems = self._push_inbox, self._problems
         self._declared += [
             s.declare_subscriber(
@@ -77,16 +115,42 @@ class CoordinatorLoop:
                 keys.teleop(f), decoding_callback(TeleopCommand, self._push_teleop, problems)
             ),
         ]
-        self._telemetry.set_time(0)
-        self._publish_path(self.core.path_message(), changed=True)
-        self._publish_roster(self.core.roster_message())
+        if not self.restored:  # a restored core publishes both at its first tick, stamped then
+            self._telemetry.set_time(0)
+            self._publish_path(self.core.path_message(), changed=True)
+            self._publish_roster(self.core.roster_message())
         self._token = s.liveliness().declare_token(keys.coordinator_alive(f))
         log.info(
-            "coordinator up: fleet %s, line %s, path s %.2f..%.2f m",
+            "coordinator up (%s): fleet %s, line %s, path %d s %.2f..%.2f m",
+            "took over a running fleet" if self.restored else "fresh start",
             f,
             " ".join(self.core.order),
+            self.core.path_id,
             self.core.path.s_start_m,
             self.core.path.s_end_m,
+        )
+
+    def _restore(self) -> None:
+        """Ask the agents what they hold; take the running fleet over if they hold a path."""
+        cfg = self.core.cfg
+        try:
+            snapshots = self._query(self._session, self._fleet, cfg.restore_timeout_s)
+        except zenoh.ZError as exc:
+            log.warning("agent state query failed (%s): starting afresh", exc)
+            return
+        resume = from_snapshots(snapshots, cfg.robot_ids)
+        if resume is None:
+            log.info("%d agents answered, none holds a path: fresh start", len(snapshots))
+            return
+        self.core = CoordinatorCore.resumed(cfg, resume)
+        self.restored = True
+        log.warning(
+            "restart: %d agents answered; path %d, line %s, estop %s, stopped %s",
+            len(snapshots),
+            resume.path_id,
+            " ".join(resume.order) or "empty",
+            resume.estop,
+            resume.stopped,
         )
 
     def step(self, timeout_s: float) -> bool:
@@ -95,7 +159,10 @@ class CoordinatorLoop:
             log.info("teleop %s %s queued for t=%.3f s", cmd.kind, cmd.value, cmd.stamp_ns * 1e-9)
             self.core.on_teleop(cmd)
         for msg in self._mailbox.drain(_INBOX):
-            if isinstance(msg, Tick):
+            if isinstance(msg, _Alive):
+                if not self.core.on_alive(msg.robot_id, msg.alive):
+                    self._problems.warning("alive", "liveliness of unknown robot %r", msg.robot_id)
+            elif isinstance(msg, Tick):
                 out = self.core.on_tick(msg)
                 if out is None:
                     self._problems.warning("old_tick", "ignored tick %d (not newer)", msg.tick)
@@ -129,6 +196,14 @@ class CoordinatorLoop:
 
     def _push_teleop(self, msg: TeleopCommand) -> None:
         self._mailbox.push(_TELEOP, msg)
+
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        try:
+            robot = keys.robot_from_key(str(sample.key_expr))
+        except ValueError:
+            self._problems.warning("alive", "liveliness on a bad key %s", sample.key_expr)
+            return
+        self._mailbox.push(_INBOX, _Alive(robot, sample.kind == zenoh.SampleKind.PUT))
 
     # --- loop thread --------------------------------------------------------------------------------
 

@@ -3,15 +3,22 @@
 The paper's core idea: follower references move with the leader's **measured** displacement along the
 path, not with time. Per step, for a fleet ordered leader first:
 
-* the leader's reference advances at ``V_cmd`` with anti-windup: never more than ``lead_max_m`` ahead of
-  the leader's measured ``s`` (without it a stalled leader surges after the stall);
+* the leader's reference advances at ``V_cmd`` with anti-windup: it does not advance past
+  ``lead_max_m`` ahead of the leader's measured ``s`` (without it a stalled leader surges after the
+  stall); with ``lead_waits`` a reference that is already further ahead (a follower just promoted)
+  waits instead of jumping back;
 * follower ``i``'s reference is ``s_leader_measured - offset_i``; the offset slews at a bounded rate
   towards ``i * spacing`` (so a re-ordered fleet moves to its new spacing without a jump), and a
   predecessor guard keeps it at least ``d_min_m`` behind the measured ``s`` of the robot ahead;
 * the reference speed ``u*`` is the filtered rate of the reference itself: the leader's measured speed
   for an unguarded follower (not ``V_cmd``: feeding ``V_cmd`` forward parks followers ``u*/lambda3``
   too close), the predecessor's for a guarded one, ``V_cmd`` for the leader;
-* ``omega* = u* * kappa(s)`` with **signed** curvature (the paper prints an absolute value; a typo).
+* ``omega* = u* * kappa(s)`` with **signed** curvature (the paper prints an absolute value; a typo);
+* optional external caps (``caps_m``: an obstacle ahead, see :mod:`conga.detour`) bound a robot's
+  reference like the predecessor guard does, the leader's included.
+
+Membership changes go through :func:`reorder` (no jump); a path re-based by a spliced detour goes
+through :func:`shifted` (the robots beyond the splice keep their places).
 
 ``mode="time"`` is the baseline the paper's own code runs: every reference advances at ``V_cmd`` in
 time, whatever the robots do. Same interface, so benchmarks can compare the two.
@@ -46,6 +53,9 @@ class PropagationConfig:
     # The guard caps the *reference* this much further back than d_min, so a robot that tracks its
     # reference with centimetre errors still never comes closer than d_min.
     guard_margin_m: float = 0.02
+    # A leader reference already more than lead_max ahead of the leader waits instead of being
+    # pulled back to it (a promoted follower may lag its reference): no jump. Off by default.
+    lead_waits: bool = False
 
     def __post_init__(self) -> None:
         _positive("spacing_m", self.spacing_m)
@@ -139,8 +149,15 @@ def propagate(
     v_cmd_mps: float,
     dt_s: float,
     cfg: PropagationConfig,
+    caps_m: Mapping[str, float] | None = None,
+    offset_targets_m: Mapping[str, float] | None = None,
 ) -> tuple[PropagationState, list[RobotReference]]:
-    """Advance every reference by one step of ``dt_s``; returns the new state and the references."""
+    """Advance every reference by one step of ``dt_s``; returns the new state and the references.
+
+    ``caps_m`` maps robot ids to an upper bound on their reference ``s`` this step (spatial mode);
+    a capped robot is reported ``guarded`` and does not feed its old speed forward.
+    ``offset_targets_m`` overrides the offset a robot slews to (default ``index * spacing``).
+    """
     _positive("dt_s", dt_s)
     if not np.isfinite(v_cmd_mps) or v_cmd_mps < 0:
         raise PropagationError(f"v_cmd_mps must be finite and >= 0, got {v_cmd_mps}")
@@ -155,8 +172,13 @@ def propagate(
     if cfg.mode == "time":
         s_new[:] = np.asarray(state.s_ref_m) + advance
     else:
-        s_new[0] = min(state.s_ref_m[0] + advance, meas[0] + cfg.lead_max_m)
+        s_lead = state.s_ref_m[0]
+        cap_lead = meas[0] + cfg.lead_max_m
+        s_new[0] = min(s_lead + advance, max(cap_lead, s_lead) if cfg.lead_waits else cap_lead)
         targets = np.arange(n) * cfg.spacing_m
+        if offset_targets_m:
+            for i, rid in enumerate(state.order):
+                targets[i] = offset_targets_m.get(rid, targets[i])
         step = cfg.spacing_rate_mps * dt_s
         offsets = offsets + np.clip(targets - offsets, -step, step)
         offsets[0] = 0.0
@@ -165,6 +187,11 @@ def propagate(
             cap = meas[i - 1] - cfg.guard_m - cfg.guard_margin_m
             guarded[i] = cap < s_i
             s_new[i] = min(s_i, cap)
+        for i, rid in enumerate(state.order):
+            extra = None if caps_m is None else caps_m.get(rid)
+            if extra is not None and extra < s_new[i]:
+                s_new[i] = float(extra)
+                guarded[i] = True
     s_new = path.clip_s(s_new)
 
     alpha = 1.0 - np.exp(-dt_s / cfg.speed_tau_s)
@@ -176,7 +203,7 @@ def propagate(
         # A guard that just caught its reference must not feed the old speed forward: the filter's
         # lag would carry the follower past the guard into the robot ahead.
         u_ref[guarded] = np.minimum(u_ref[guarded], np.maximum(rate[guarded], 0.0))
-        u_ref[0] = rate[0]
+        u_ref[0] = max(rate[0], 0.0) if guarded[0] else rate[0]
     pts = path.evaluate(s_new)
     refs = [
         RobotReference(
@@ -200,6 +227,29 @@ def propagate(
         u_ref_mps=tuple(float(v) for v in u_ref),
     )
     return new_state, refs
+
+
+def shifted(state: PropagationState, s_from_m: float, shift_m: float) -> PropagationState:
+    """The state on a path whose part beyond ``s_from_m`` moved by ``shift_m`` in arc length.
+
+    A spliced detour re-bases everything after it: a robot whose reference lies at or beyond
+    ``s_from_m`` keeps its place at ``s + shift_m``. Offsets (behind the leader's measured s)
+    change by the shift when the leader and the robot are on different sides of the splice, so no
+    reference jumps on the ground.
+    """
+    if not np.isfinite(shift_m) or not np.isfinite(s_from_m):
+        raise PropagationError(f"shift must be finite, got s_from={s_from_m}, shift={shift_m}")
+    if not state.order:
+        return state
+    ahead = [s >= s_from_m for s in state.s_ref_m]
+    lead = float(ahead[0])
+    return replace(
+        state,
+        s_ref_m=tuple(s + shift_m if a else s for s, a in zip(state.s_ref_m, ahead, strict=True)),
+        offset_m=tuple(
+            o + shift_m * (lead - float(a)) for o, a in zip(state.offset_m, ahead, strict=True)
+        ),
+    )
 
 
 def _check_order(order: Sequence[str]) -> tuple[str, ...]:

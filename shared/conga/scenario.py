@@ -33,9 +33,10 @@ FAULT_PARAMS: dict[str, frozenset[str]] = {
     "mocap_dropout": frozenset({"for_s"}),
     "mocap_delay": frozenset({"ms", "for_s"}),
     "garbage": frozenset({"key", "count", "seed"}),
+    "stall": frozenset({"for_s"}),  # the robot's wheels blocked in the simulator (benchmarks)
 }
 FAULT_KINDS = tuple(FAULT_PARAMS)
-_FAULT_NEEDS_ROBOT = {"kill_agent", "hang_agent", "restart_agent", "mocap_dropout"}
+_FAULT_NEEDS_ROBOT = {"kill_agent", "hang_agent", "restart_agent", "mocap_dropout", "stall"}
 
 
 class ScenarioError(ValueError):
@@ -57,6 +58,8 @@ class FleetSpec:
     propagation: str = "spatial"
     d_min_m: float | None = None
     lead_max_m: float = 0.05
+    clearance_m: float = 0.5
+    """Distance every detour keeps from a lost robot's last known pose (centre to centre)."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -180,7 +183,9 @@ def parse(data: Mapping[str, Any], *, name: str = "scenario") -> Scenario:
 
 def _fleet(t: Mapping[str, Any]) -> FleetSpec:
     where = "[fleet]"
-    _keys(where, t, {"spacing_m", "speed_mps", "propagation", "d_min_m", "lead_max_m"})
+    _keys(
+        where, t, {"spacing_m", "speed_mps", "propagation", "d_min_m", "lead_max_m", "clearance_m"}
+    )
     spacing = _num(where, t, "spacing_m", required=True, gt=0)
     d_min = _num(where, t, "d_min_m", default=None, gt=0)
     if d_min is not None and d_min >= spacing:
@@ -191,6 +196,7 @@ def _fleet(t: Mapping[str, Any]) -> FleetSpec:
         propagation=_choice(where, t, "propagation", PROPAGATIONS, "spatial"),
         d_min_m=d_min,
         lead_max_m=_num(where, t, "lead_max_m", default=0.05, gt=0),
+        clearance_m=_num(where, t, "clearance_m", default=0.5, gt=0),
     )
 
 

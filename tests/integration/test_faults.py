@@ -13,7 +13,7 @@ pytestmark = pytest.mark.integration
 
 SCENARIOS = Path(__file__).parents[2] / "deploy" / "scenarios"
 TICK_S = 1.0 / 120.0
-AGENT_LEASE_S = 0.25
+AGENT_LEASE_S = 0.5
 
 
 def run(tmp_path: Path, name: str) -> tuple[dict[str, Any], dict[str, Any]]:

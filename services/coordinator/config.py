@@ -1,0 +1,132 @@
+"""The coordinator's settings: what it takes from the scenario, plus its own fault-handling tuning.
+
+Fault timeouts are in simulation time. They are long on purpose: a robot whose pose is missing for
+``pose_timeout_s`` (1 s: five times the agents' 0.2 s stale-pose watchdog) or that does not move for
+``stuck_s`` (5 s) while its reference runs ``stuck_lead_m`` ahead is declared lost, so a short mocap
+dropout or a 3 s stall is ridden out by the agents' own watchdogs and the predecessor guard.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field, fields
+from typing import cast
+
+from conga.control import LAIKAGO_LIMITS, TURTLEBOT3_LIMITS, Limits
+from conga.propagation import Mode, PropagationConfig
+from conga.replan import Method
+from conga.scenario import Scenario
+
+# Limits per robot kind: a gap closes no faster than the slowest robot can catch up. Offsets
+# slew at this share of the headroom above V_cmd; the rest lets a robot that fell behind its
+# reference (curves slow a TurtleBot3: its wheel limit) catch up again.
+_LIMITS = {"turtlebot3": TURTLEBOT3_LIMITS, "laikago": LAIKAGO_LIMITS}
+_SPEED_MAX_MPS = {kind: lim.u_max_mps for kind, lim in _LIMITS.items()}
+_SPACING_RATE_MPS = (0.01, 0.1)  # bounds of the rate at which offsets slew to a new spacing
+_HEADROOM_SHARE = 0.7
+# A standing robot's median position (15 poses) scatters by ~0.3 sigma of the mocap noise.
+_WIDEN_TOL_M = 0.03
+_WIDEN_NOISE_SHARE = 0.8
+
+
+class CoordinatorError(ValueError):
+    """A coordinator configuration or request that cannot be carried out."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class CoordinatorConfig:
+    """Everything the coordinator needs from the scenario, plus its own tuning."""
+
+    robot_ids: tuple[str, ...]
+    propagation: PropagationConfig
+    speed_mps: float
+    replan: Method = "bspline"
+    goal_m: float = 2.0
+    bend_m: float = 1.0
+    keep_ahead_m: float = 1.0
+    prune_behind_m: float = 2.0
+    window_m: float = 0.5
+    republish_s: float = 1.0
+    sample_step_m: float = 0.05
+    # --- membership (sim time) ---
+    pose_timeout_s: float = 1.0
+    stuck_s: float = 5.0
+    stuck_lead_m: float = 0.3
+    stuck_move_m: float = 0.05
+    join_tol_m: float = 0.1
+    join_hold_s: float = 0.5
+    """A joining robot becomes a follower once within ``join_tol_m`` of its reference this long."""
+    # --- obstacles and detours ---
+    clearance_m: float = 0.5
+    track_margin_m: float = 0.05
+    """Detours are planned this much wider than ``clearance_m``: robots cut curves a little."""
+    widen_tol_m: float = 0.03
+    """A lost robot measured this far outside its obstacle capsule stretches it (mocap noise)."""
+    coast_s: float = 0.7
+    """How long a lost robot may keep rolling (firmware dead-man 0.5 s plus braking)."""
+    approach_m: float = 1.5
+    standoff_m: float = 1.0
+    """While no detour fits, robots behind a lost one stop advancing this far (arc length) before it
+    (never closer than the predecessor guard), so there is room to leave the path when one does."""
+    max_curvature_per_m: float = 6.0
+    detour_margin_m: float = 0.05
+    detour_retry_s: float = 0.25
+    # --- restart ---
+    restore_timeout_s: float = 2.0
+    """Wall time a (re)starting coordinator waits for the agents' state answers."""
+    limits: Mapping[str, Limits] = field(default_factory=dict)
+    """Each robot's speed limits (by kind), for how fast it can close a gap in a bend."""
+
+    def speed_limit_mps(self, robot_id: str, kappa_per_m: float) -> float:
+        """The fastest a robot can drive on a path of curvature ``kappa`` (inf: unknown kind)."""
+        lim = self.limits.get(robot_id)
+        if lim is None:
+            return math.inf
+        u = lim.u_max_mps
+        k = abs(kappa_per_m)
+        if lim.wheel_separation_m is not None:
+            u = min(u, lim.u_max_mps / (1.0 + 0.5 * lim.wheel_separation_m * k))
+        return min(u, lim.omega_max_radps / k) if k > 1e-9 else u
+
+    def __post_init__(self) -> None:
+        if not self.robot_ids:
+            raise CoordinatorError("robot_ids: need at least one robot (the first one leads)")
+        if len(set(self.robot_ids)) != len(self.robot_ids):
+            raise CoordinatorError(f"robot_ids: duplicates in {list(self.robot_ids)}")
+        if not (math.isfinite(self.speed_mps) and self.speed_mps >= 0.0):
+            raise CoordinatorError(f"speed_mps: must be finite and >= 0, got {self.speed_mps}")
+        skip = {"robot_ids", "propagation", "speed_mps", "replan", "limits"}
+        for f in fields(self):
+            if f.name in skip:
+                continue
+            value = getattr(self, f.name)
+            if not (math.isfinite(value) and value > 0.0):
+                raise CoordinatorError(f"{f.name}: must be positive and finite, got {value}")
+        if self.bend_m > self.goal_m:
+            raise CoordinatorError(f"bend_m: must be <= goal_m ({self.goal_m}), got {self.bend_m}")
+
+    @classmethod
+    def from_scenario(cls, scenario: Scenario) -> CoordinatorConfig:
+        fleet = scenario.fleet
+        top = min(_SPEED_MAX_MPS.get(r.kind, math.inf) for r in scenario.robots)
+        lo, hi = _SPACING_RATE_MPS
+        rate = min(hi, max(lo, _HEADROOM_SHARE * (top - fleet.speed_mps)))
+        return cls(
+            robot_ids=scenario.robot_ids,
+            propagation=PropagationConfig(
+                spacing_m=fleet.spacing_m,
+                mode=cast(Mode, fleet.propagation),
+                d_min_m=fleet.d_min_m,
+                lead_max_m=fleet.lead_max_m,
+                spacing_rate_mps=rate,
+                lead_waits=True,
+            ),
+            speed_mps=fleet.speed_mps,
+            replan=cast(Method, scenario.path.replan),
+            goal_m=scenario.path.goal_m,
+            bend_m=scenario.path.bend_m,
+            clearance_m=fleet.clearance_m,
+            widen_tol_m=_WIDEN_TOL_M + _WIDEN_NOISE_SHARE * scenario.mocap.noise_std_m,
+            limits={r.robot_id: _LIMITS[r.kind] for r in scenario.robots if r.kind in _LIMITS},
+        )

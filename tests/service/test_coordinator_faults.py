@@ -1,0 +1,754 @@
+"""Coordinator faults, closed loop: the real CoordinatorCore drives a kinematic TurtleBot3 fleet
+(paper law, unicycle, TB3 limits) at 30 Hz of simulation time, no processes; one test over Zenoh.
+
+Measured (4 robots, 1 m apart, 0.18 m/s unless said; clearance 0.5 m, detours planned 0.55 m):
+* leader killed: lost at the tick the token goes; tb1 leads on at >= 0.175 m/s (no stop); the
+  line passes the lost robot at >= 0.576 m; live robots >= 0.906 m apart; no reference moves more
+  than (V + spacing rate) dt = 0.208 m/s x dt in a tick;
+* follower killed (0.12 m/s): the gap, 2.57 m along the path (2 m plus the detour's 0.57 m),
+  closes to 1.13 m in 25 s (slower through the detour's bends: a TurtleBot3 cannot go much
+  faster than V there); nobody within 0.58 m of the lost robot, live robots >= 0.815 m apart;
+* rejoin (0.12 m/s): waits until tb3 passed it (14.4 s), then a follower (on its reference
+  within 0.1 m for 0.5 s) 28.2 s after the restart: it stood 0.55 m beside the detour, and the
+  paper law's gains close a lateral error with a time constant of ~1 / (0.6 u);
+* pose timeout: lost 1.03 s after the last pose; stuck: a follower 6.7 s after its wheels block
+  (its reference first has to run 0.3 m ahead), the leader 4.9 s (5 s since it was last 5 cm
+  away); a 3 s stall is not a loss;
+* coordinator restart: references continue with steps <= (V + rate) dt and equal those of a
+  never-killed coordinator within 3e-8 after 1.5 s; during a closing gap they trail it by <= V dt.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import queue
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field, replace
+from pathlib import Path as FsPath
+from typing import Any
+
+import numpy as np
+import pytest
+import zenoh
+
+from conga import keys
+from conga.control import (
+    GAINS,
+    TURTLEBOT3_LIMITS,
+    ZERO,
+    Command,
+    Pose2D,
+    RefState,
+    get_law,
+    select_frame,
+)
+from conga.kinematics import unicycle_step
+from conga.messages import (
+    AgentStatus,
+    Message,
+    PathMessage,
+    Pose,
+    Reference,
+    RobotState,
+    Role,
+    Roster,
+    Status,
+    TeleopCommand,
+    TeleopKind,
+    Tick,
+    decode_any,
+)
+from conga.scenario import Scenario, parse
+from conga.telemetry import Telemetry, read_recording
+from services.common.bus import BusConfig, endpoint, free_ports, open_session
+from services.coordinator.config import CoordinatorConfig
+from services.coordinator.core import CoordinatorCore, TickOutput
+from services.coordinator.loop import CoordinatorLoop
+from services.coordinator.restore import from_snapshots
+from services.robot_agent.state import AgentSnapshot, replies
+
+IDS = ("tb0", "tb1", "tb2", "tb3")
+RATE_HZ = 30
+DT_NS = round(1e9 / RATE_HZ)
+DT_S = DT_NS * 1e-9
+FIRMWARE_TIMEOUT_S = 0.5  # a dead agent's robot keeps its last command this long
+AGENT_STALE_S = 0.2  # an agent without fresh poses commands zero after this
+
+
+def scenario(speed_mps: float = 0.18, **fleet: object) -> Scenario:
+    return parse(
+        {
+            "fleet": {"spacing_m": 1.0, "speed_mps": speed_mps, **fleet},
+            "robots": [{"id": rid} for rid in IDS],
+            "path": {"goal_m": 2.0, "bend_m": 1.0},
+        },
+        name="coordinator_faults",
+    )
+
+
+@dataclass
+class Fleet:
+    """Kinematic robots tracking the core's references; faults are injected by the test."""
+
+    core: CoordinatorCore
+    poses: dict[str, Pose2D] = field(default_factory=dict)
+    frames: dict[str, float] = field(default_factory=dict)
+    cmds: dict[str, Command] = field(default_factory=dict)
+    killed: dict[str, int] = field(default_factory=dict)  # robot -> tick of the kill
+    stalled: set[str] = field(default_factory=set)  # wheels blocked
+    blind: dict[str, int] = field(default_factory=dict)  # mocap lost it since tick
+    k: int = 0
+    outs: list[TickOutput] = field(default_factory=list)
+    history: dict[str, list[tuple[float, float]]] = field(default_factory=dict)
+
+    @classmethod
+    def start(cls, core: CoordinatorCore) -> Fleet:
+        fleet = cls(core=core)
+        s_ref = core.s_reference_m
+        pts = core.path.evaluate(list(s_ref.values()))
+        for i, rid in enumerate(s_ref):
+            th = float(pts.theta_rad[i])
+            fleet.poses[rid] = Pose2D(x_m=float(pts.x_m[i]), y_m=float(pts.y_m[i]), theta_rad=th)
+            fleet.frames[rid] = select_frame(th, 0.0)
+            fleet.cmds[rid] = ZERO
+            fleet.history[rid] = []
+            core.on_alive(rid, True)
+        return fleet
+
+    @property
+    def t_s(self) -> float:
+        return self.k * DT_S
+
+    def kill(self, rid: str) -> None:
+        self.killed[rid] = self.k
+        self.core.on_alive(rid, False)
+
+    def restart(self, rid: str) -> None:
+        del self.killed[rid]
+        self.core.on_alive(rid, True)
+
+    def pose_msg(self, rid: str) -> Pose:
+        p = self.poses[rid]
+        k = self.k
+        return Pose(
+            seq=k,
+            stamp_ns=k * DT_NS,
+            robot_id=rid,
+            x_m=p.x_m,
+            y_m=p.y_m,
+            theta_rad=p.theta_rad,
+            tick=k,
+            sent_wall_ns=0,
+        )
+
+    def step(self, core: CoordinatorCore | None = None) -> TickOutput:
+        core = core or self.core
+        k = self.k
+        for rid in self.poses:
+            if rid not in self.blind:
+                assert core.on_pose(self.pose_msg(rid))
+        out = core.on_tick(Tick(seq=k, stamp_ns=k * DT_NS, tick=k, dt_ns=DT_NS))
+        assert out is not None
+        refs = {r.robot_id: r for r in out.references}
+        for rid, pose in self.poses.items():
+            self.cmds[rid] = self._command(rid, pose, refs.get(rid))
+            move = ZERO if rid in self.stalled else self.cmds[rid]
+            self.poses[rid] = unicycle_step(pose, move, DT_S)
+            self.history[rid].append((self.poses[rid].x_m, self.poses[rid].y_m))
+        self.k += 1
+        self.outs.append(out)
+        return out
+
+    def _command(self, rid: str, pose: Pose2D, ref: Reference | None) -> Command:
+        if rid in self.killed:  # the firmware keeps the last command, then its dead-man stops it
+            coasting = (self.k - self.killed[rid]) * DT_S <= FIRMWARE_TIMEOUT_S
+            return self.cmds[rid] if coasting else ZERO
+        if rid in self.blind and (self.k - self.blind[rid]) * DT_S > AGENT_STALE_S:
+            return ZERO
+        if ref is None:
+            return ZERO
+        self.frames[rid] = select_frame(ref.theta_rad, self.frames[rid])
+        rs = RefState(
+            x_m=ref.x_m,
+            y_m=ref.y_m,
+            theta_rad=ref.theta_rad,
+            u_mps=ref.u_mps,
+            omega_radps=ref.omega_radps,
+        )
+        law = get_law("paper")
+        out = law(pose, rs, GAINS["turtlebot3"], TURTLEBOT3_LIMITS, frame_rad=self.frames[rid])
+        sent: Command = out.sent
+        return sent
+
+    def run(self, seconds: float) -> list[TickOutput]:
+        return [self.step() for _ in range(round(seconds * RATE_HZ))]
+
+    def xy(self, rid: str) -> np.ndarray:
+        return np.array([self.poses[rid].x_m, self.poses[rid].y_m])
+
+
+def roster_events(outs: Iterable[TickOutput]) -> list[tuple[int, dict[str, object]]]:
+    return [(o.tick, json.loads(e.text)) for o in outs for e in o.events if e.category == "roster"]
+
+
+def obstacle_events(outs: Iterable[TickOutput]) -> list[dict[str, object]]:
+    return [json.loads(e.text) for o in outs for e in o.events if e.category == "obstacle"]
+
+
+def track(outs: list[TickOutput], rid: str) -> tuple[np.ndarray, np.ndarray]:
+    """(tick, (x, y, s)) of one robot's references."""
+    rows = [(o.tick, r.x_m, r.y_m, r.s_m) for o in outs for r in o.references if r.robot_id == rid]
+    arr = np.array(rows)
+    return arr[:, 0], arr[:, 1:]
+
+
+def max_step_m(outs: list[TickOutput], rid: str) -> float:
+    """Largest per-tick move of a robot's reference on the ground."""
+    ticks, xys = track(outs, rid)
+    assert np.all(np.diff(ticks) == 1)
+    return float(np.max(np.hypot(*np.diff(xys[:, :2], axis=0).T)))
+
+
+def min_distance(fleet: Fleet, a: str, b: str, since: int = 0) -> float:
+    pa, pb = np.array(fleet.history[a][since:]), np.array(fleet.history[b][since:])
+    return float(np.min(np.hypot(*(pa - pb).T)))
+
+
+# --- leader lost -----------------------------------------------------------------------------------
+
+
+def test_leader_killed_next_robot_leads_without_a_stop_or_jump_and_passes_clear() -> None:
+    core = CoordinatorCore.from_scenario(scenario())
+    cfg = core.cfg
+    fleet = Fleet.start(core)
+    fleet.run(4.0)
+    kill_tick = fleet.k
+    fleet.kill("tb0")
+    outs = fleet.run(12.0)
+    # detected at the very next tick, one roster change: tb1 leads, indices shift
+    (tick, ev), *rest = roster_events(outs)
+    assert tick == kill_tick and not rest
+    assert ev["reason"] == "liveliness" and ev["robot"] == "tb0" and ev["leader"] == "tb1"
+    assert ev["order"] == ["tb1", "tb2", "tb3"]
+    assert ev["states"] == {"tb0": "lost", "tb1": "leader", "tb2": "follower", "tb3": "follower"}
+    # the obstacle is planned round at once (the lost robot is still rolling: a capsule)
+    (obs,) = obstacle_events(outs)
+    assert obs["robot"] == "tb0" and obs["action"] == "detour"
+    assert outs[0].path_changed and core.path_id >= 1
+    # the references of the robots that stay never jump (promotion, reorder, splice)
+    bound = (cfg.speed_mps + cfg.propagation.spacing_rate_mps) * DT_S
+    for rid in ("tb1", "tb2", "tb3"):
+        assert max_step_m(fleet.outs, rid) <= bound * 1.0001
+    # tb1 leads on without a stop
+    speeds = np.hypot(*np.diff(np.array(fleet.history["tb1"][kill_tick:]), axis=0).T) / DT_S
+    assert float(np.min(speeds)) > 0.17
+    # nobody comes within the clearance of the lost robot; the live ones keep their distance
+    for rid in ("tb1", "tb2", "tb3"):
+        assert min_distance(fleet, rid, "tb0", kill_tick) >= cfg.clearance_m
+    assert min_distance(fleet, "tb1", "tb2") > 0.85 and min_distance(fleet, "tb2", "tb3") > 0.85
+    # past the obstacle the line holds its spacing and follows its references
+    last = outs[-1]
+    assert last.gaps_m == pytest.approx({"tb2": 1.0, "tb3": 1.0}, abs=0.01)
+    assert core.propagation_state.offset_m == pytest.approx((0.0, 1.0, 2.0), abs=1e-12)
+    for ref in last.references:
+        assert ref.role is (Role.LEADER if ref.robot_id == "tb1" else Role.FOLLOWER)
+        assert math.hypot(*(fleet.xy(ref.robot_id) - (ref.x_m, ref.y_m))) < 0.01
+    assert {r.robot_id for r in last.references} == {"tb1", "tb2", "tb3"}  # dead: no hold ref
+
+
+def test_lost_robot_in_the_way_without_room_holds_the_robots_behind_until_there_is() -> None:
+    """A follower is lost where the robot behind is already close and the robot ahead is near:
+    no detour fits, so the robot behind is held (a stop, not a collision) until one does."""
+    core = CoordinatorCore.from_scenario(scenario())
+    fleet = Fleet.start(core)
+    fleet.run(2.0)
+    # Stop the whole line, bring tb2 up close behind tb1 by hand, then lose tb1.
+    fleet.stalled = {"tb0", "tb1", "tb2", "tb3"}
+    p1 = fleet.poses["tb1"]
+    fleet.poses["tb2"] = Pose2D(x_m=p1.x_m - 0.75, y_m=p1.y_m, theta_rad=p1.theta_rad)
+    fleet.run(0.1)
+    fleet.stalled = set()
+    kill_tick = fleet.k
+    fleet.kill("tb1")
+    outs = fleet.run(8.0)
+    actions = [e["action"] for e in obstacle_events(outs)]
+    assert actions[0] == "hold" and actions[-1] == "detour"
+    assert actions.count("hold") == 1 and actions.count("detour") == 1
+    # tb2 never came within the guard of the lost robot while held, nor within clearance after
+    assert min_distance(fleet, "tb2", "tb1", kill_tick) >= 0.5
+    assert min_distance(fleet, "tb3", "tb1", kill_tick) >= 0.5
+
+
+# --- follower lost -----------------------------------------------------------------------------------
+
+
+def test_follower_killed_gap_closes_and_nobody_comes_within_clearance() -> None:
+    core = CoordinatorCore.from_scenario(scenario(speed_mps=0.12))
+    cfg = core.cfg
+    fleet = Fleet.start(core)
+    fleet.run(3.0)
+    kill_tick = fleet.k
+    fleet.kill("tb1")
+    outs = fleet.run(25.0)
+    (tick, ev), *_ = roster_events(outs)
+    assert tick == kill_tick and ev["order"] == ["tb0", "tb2", "tb3"] and ev["leader"] == "tb0"
+    assert [e["action"] for e in obstacle_events(outs)] == ["detour"]
+    for rid in ("tb0", "tb2", "tb3"):
+        assert max_step_m(fleet.outs, rid) <= (0.22 + cfg.propagation.spacing_rate_mps) * DT_S
+        assert min_distance(fleet, rid, "tb1", kill_tick) >= cfg.clearance_m
+    assert min_distance(fleet, "tb0", "tb2") > 0.7 and min_distance(fleet, "tb2", "tb3") > 0.7
+    # the gap closed to the spacing (it was 2 m, plus the detour's extra length)
+    gaps = np.array([[o.gaps_m["tb2"], o.gaps_m["tb3"]] for o in outs])
+    assert gaps[0, 0] > 1.9 and gaps[-1, 0] < 1.15 and gaps[-1, 1] == pytest.approx(1.0, abs=0.05)
+    assert np.all(np.diff(gaps[:, 0]) < 1e-3)  # closing monotonically (smoothly), no bounce
+    for ref in outs[-1].references:  # and on their references all along the way
+        assert math.hypot(*(fleet.xy(ref.robot_id) - (ref.x_m, ref.y_m))) < 0.02
+
+
+def test_two_followers_lost_together_get_one_detour_round_both() -> None:
+    core = CoordinatorCore.from_scenario(scenario(speed_mps=0.12))
+    fleet = Fleet.start(core)
+    fleet.run(3.0)
+    kill_tick = fleet.k
+    fleet.kill("tb1")
+    fleet.kill("tb2")
+    outs = fleet.run(14.0)
+    assert roster_events(outs)[-1][1]["order"] == ["tb0", "tb3"]
+    # one splice (two overlapping ones would undo each other, tick after tick)
+    assert [e["action"] for e in obstacle_events(outs)] == ["detour"]
+    assert sum(1 for e in core.path.segments if e.kind == "detour") == 1
+    for lost in ("tb1", "tb2"):
+        assert min_distance(fleet, "tb3", lost, kill_tick) >= core.cfg.clearance_m
+
+
+def test_lost_tail_needs_no_detour() -> None:
+    core = CoordinatorCore.from_scenario(scenario())
+    fleet = Fleet.start(core)
+    fleet.run(2.0)
+    fleet.kill("tb3")
+    outs = fleet.run(3.0)
+    assert roster_events(outs)[0][1]["order"] == ["tb0", "tb1", "tb2"]
+    assert obstacle_events(outs) == [] and not any(o.path_changed for o in outs[1:])
+
+
+# --- rejoin -----------------------------------------------------------------------------------------
+
+
+def test_restarted_agent_rejoins_at_the_tail_once_the_line_has_passed() -> None:
+    core = CoordinatorCore.from_scenario(scenario(speed_mps=0.12))
+    fleet = Fleet.start(core)
+    fleet.run(3.0)
+    fleet.kill("tb2")
+    fleet.run(2.0)
+    back_tick = fleet.k
+    fleet.restart("tb2")
+    outs = fleet.run(31.0)
+    events = roster_events(outs)
+    reasons = [(ev["reason"], ev["robot"]) for _, ev in events]
+    assert reasons == [("restarted", "tb2"), ("joined", "tb2"), ("settled", "tb2")]
+    assert events[0][0] == back_tick and events[0][1]["states"]["tb2"] == "joining"
+    assert "tb2" not in events[0][1]["order"]  # it waits: tb3 still has to pass it
+    joined = events[1][1]
+    assert joined["order"] == ["tb0", "tb1", "tb3", "tb2"] and joined["states"]["tb2"] == "joining"
+    assert events[2][1]["states"]["tb2"] == "follower"
+    # while waiting it got hold references at the pose where it came back (its agent is alive)
+    waiting = [o for o in outs if events[0][0] <= o.tick < events[1][0]]
+    held = [r for o in waiting for r in o.references if r.robot_id == "tb2"]
+    assert held and all(r.role is Role.HOLD and r.u_mps == 0.0 for r in held)
+    assert len({(r.x_m, r.y_m) for r in held}) == 1
+    # tb3 passed it with the clearance; at the end it follows the tail at the spacing
+    assert min_distance(fleet, "tb3", "tb2", back_tick) >= 0.5
+    assert min_distance(fleet, "tb3", "tb2", events[1][0]) >= 0.7
+    assert core.order == ("tb0", "tb1", "tb3", "tb2")
+    assert 0.9 < outs[-1].gaps_m["tb2"] < 1.4  # still closing up at the spacing rate
+
+
+# --- watchdogs ---------------------------------------------------------------------------------------
+
+
+def test_pose_timeout_declares_lost_and_a_pose_that_comes_back_rejoins() -> None:
+    core = CoordinatorCore.from_scenario(scenario())
+    fleet = Fleet.start(core)
+    fleet.run(3.0)
+    last_seen = fleet.k - 1
+    fleet.blind["tb3"] = fleet.k
+    outs = fleet.run(1.5)
+    (tick, ev), *_ = roster_events(outs)
+    assert ev["reason"] == "pose_timeout" and ev["robot"] == "tb3"
+    assert (tick - last_seen) * DT_S == pytest.approx(core.cfg.pose_timeout_s, abs=DT_S)
+    del fleet.blind["tb3"]
+    outs = fleet.run(0.5)
+    (_, ev), *_ = roster_events(outs)
+    assert ev["reason"] == "pose_back" and ev["states"]["tb3"] == "joining"
+
+
+def test_a_3_s_stall_is_not_a_loss_but_a_stuck_robot_is() -> None:
+    core = CoordinatorCore.from_scenario(scenario())
+    fleet = Fleet.start(core)
+    fleet.run(2.0)
+    fleet.stalled = {"tb0"}  # leader's wheels blocked for 3 s
+    fleet.run(3.0)
+    fleet.stalled = set()
+    fleet.run(2.0)
+    fleet.stalled = {"tb2"}  # a follower, for good
+    stall_tick = fleet.k
+    fleet.run(9.0)
+    events = roster_events(fleet.outs)
+    assert [(ev["reason"], ev["robot"]) for _, ev in events[1:]] == [("stuck", "tb2")]
+    lost_after_s = (events[1][0] - stall_tick) * DT_S
+    # its reference must first run stuck_lead_m ahead (~1.7 s at 0.18 m/s), then stuck_s
+    assert core.cfg.stuck_s < lost_after_s < core.cfg.stuck_s + 2.5
+    assert core.order == ("tb0", "tb1", "tb3")  # tb3, held behind it by the guard, is not stuck
+
+
+def test_stuck_leader_is_lost_after_stuck_s() -> None:
+    core = CoordinatorCore.from_scenario(scenario())
+    fleet = Fleet.start(core)
+    fleet.run(1.0)
+    fleet.stalled = {"tb0"}
+    stall_tick = fleet.k
+    fleet.run(6.0)
+    (tick, ev), *_ = roster_events(fleet.outs[stall_tick:])
+    assert ev["reason"] == "stuck" and ev["leader"] == "tb1"
+    # the clock starts when it was last stuck_move_m away (up to 0.05 / 0.18 s before the stall)
+    cfg = core.cfg
+    lost_after_s = (tick - stall_tick) * DT_S
+    assert cfg.stuck_s - cfg.stuck_move_m / cfg.speed_mps - DT_S <= lost_after_s
+    assert lost_after_s <= cfg.stuck_s + DT_S
+
+
+def test_liveliness_of_unknown_robots_is_dropped_and_counted() -> None:
+    core = CoordinatorCore.from_scenario(scenario())
+    assert not core.on_alive("zz", False)
+    assert core.dropped == {"unknown_robot": 1}
+
+
+# --- estop ------------------------------------------------------------------------------------------
+
+
+def test_loss_under_estop_keeps_everyone_holding() -> None:
+    core = CoordinatorCore.from_scenario(scenario())
+    fleet = Fleet.start(core)
+    fleet.run(2.0)
+    core.on_teleop(
+        TeleopCommand(seq=1, stamp_ns=fleet.k * DT_NS, kind=TeleopKind.ESTOP, value=0.0, source="t")
+    )
+    fleet.run(1.0)
+    fleet.kill("tb0")
+    outs = fleet.run(2.0)
+    _, ev = roster_events(outs)[0]
+    assert ev["states"] == {"tb0": "lost", "tb1": "hold", "tb2": "hold", "tb3": "hold"}
+    assert all(r.role is Role.HOLD and r.u_mps == 0.0 for o in outs for r in o.references)
+
+
+# --- coordinator restart -------------------------------------------------------------------------------
+
+
+def snapshots_of(fleet: Fleet, outs: list[TickOutput]) -> dict[str, AgentSnapshot]:
+    """What every live agent holds: the last reference, path and roster it received."""
+    refs: dict[str, Reference] = {}
+    path = roster = None
+    for o in outs:
+        refs.update({r.robot_id: r for r in o.references})
+        path = o.path or path
+        roster = o.roster or roster
+    out = {}
+    for rid, ref in refs.items():
+        if rid in fleet.killed:
+            continue
+        status = AgentStatus(
+            seq=1,
+            stamp_ns=ref.stamp_ns,
+            robot_id=rid,
+            kind="turtlebot3",
+            status=Status.TRACKING,
+            last_s_m=ref.s_m,
+            pose_age_ms=0.0,
+            reference_age_ms=0.0,
+        )
+        out[rid] = AgentSnapshot(
+            robot_id=rid, status=status, reference=ref, path=path, roster=roster
+        )
+    return out
+
+
+def restart_and_compare(lose: str | None) -> tuple[list[float], list[dict[str, float]]]:
+    """Core A never dies; core B is rebuilt from what the agents hold after A ran 8 s (a turn in
+    the path, optionally a lost robot and its detour). Both then see the same robots for 2 s.
+    Returns per tick: B's worst reference step, and B's worst difference from A per field."""
+    sc = scenario()
+    a = CoordinatorCore.from_scenario(sc)
+    fleet = Fleet.start(a)
+    turn = TeleopCommand(seq=1, stamp_ns=2 * 10**9, kind=TeleopKind.TURN, value=0.3, source="t")
+    a.on_teleop(turn)
+    fleet.run(3.0)
+    if lose is not None:
+        fleet.kill(lose)
+    fleet.run(5.0)
+    resume = from_snapshots(snapshots_of(fleet, fleet.outs), sc.robot_ids)
+    assert resume is not None
+    line = tuple(rid for rid in IDS if rid != lose)
+    assert resume.order == line and resume.path_id == a.path_id
+    b = CoordinatorCore.resumed(CoordinatorConfig.from_scenario(sc), resume)
+    for rid in line:
+        b.on_alive(rid, True)
+    s = np.linspace(a.path.s_start_m, a.path.s_end_m, 3001)
+    assert np.array_equal(b.path.position(s), a.path.position(s))
+    prev = {r.robot_id: r for r in fleet.outs[-1].references}
+    steps, diffs = [], []
+    for i in range(2 * RATE_HZ):
+        k = fleet.k
+        for rid in fleet.poses:
+            a.on_pose(fleet.pose_msg(rid))
+        out_a = a.on_tick(Tick(seq=k, stamp_ns=k * DT_NS, tick=k, dt_ns=DT_NS))
+        out_b = fleet.step(b)
+        assert out_a is not None
+        if i == 0:  # B's first tick: a restored roster, the stored path, counters continued
+            (_, ev), *_ = roster_events([out_b])
+            assert ev["reason"] == "restored" and ev["order"] == list(line)
+            assert out_b.path is not None and out_b.path.path_id == a.path_id
+            for ref in out_b.references:
+                assert ref.seq == prev[ref.robot_id].seq + 1
+        ra = {r.robot_id: r for r in out_a.references}
+        assert [r.robot_id for r in out_b.references] == list(ra)
+        steps.append(max(abs(r.s_m - prev[r.robot_id].s_m) for r in out_b.references))
+        diffs.append(
+            {
+                f: max(abs(getattr(ra[r.robot_id], f) - getattr(r, f)) for r in out_b.references)
+                for f in ("s_m", "x_m", "y_m", "theta_rad", "u_mps", "omega_radps")
+            }
+        )
+        prev = {r.robot_id: r for r in out_b.references}
+    assert b.order == a.order and b.states == a.states and b.path_id == a.path_id
+    return steps, diffs
+
+
+def test_restarted_coordinator_continues_the_line_exactly() -> None:
+    steps, diffs = restart_and_compare(lose=None)
+    cfg = CoordinatorConfig.from_scenario(scenario())
+    assert max(steps) <= (cfg.speed_mps + cfg.propagation.spacing_rate_mps) * DT_S
+    # B's speed filter starts from the stored speeds and a re-anchored offset; after 1.5 s B is
+    # A (the difference decays with the 0.1 s speed filter: measured 3e-8 then)
+    assert max(max(d.values()) for d in diffs[3 * RATE_HZ // 2 :]) < 1e-6
+
+
+def test_restarted_coordinator_after_a_loss_continues_without_a_jump() -> None:
+    """Offsets still slewing (the gap of the lost robot closing): B anchors them to where the
+    leader is at its first tick, so nothing jumps; it trails A by at most one tick's V dt."""
+    steps, diffs = restart_and_compare(lose="tb1")
+    cfg = CoordinatorConfig.from_scenario(scenario())
+    assert max(steps) <= (cfg.speed_mps + cfg.propagation.spacing_rate_mps) * DT_S
+    assert max(d["s_m"] for d in diffs) <= (cfg.speed_mps + cfg.propagation.spacing_rate_mps) * DT_S
+    # the reference speed differs by one filter step of the slewing rate, then decays
+    alpha = 1.0 - math.exp(-DT_S / cfg.propagation.speed_tau_s)
+    assert max(d["u_mps"] for d in diffs) <= alpha * cfg.speed_mps + 1e-9
+
+
+def test_restore_without_a_stored_path_is_a_fresh_start() -> None:
+    assert from_snapshots({}, IDS) is None
+    core = CoordinatorCore.from_scenario(scenario())
+    fleet = Fleet.start(core)
+    out = fleet.step()
+    snaps = snapshots_of(fleet, [replace(out, path=None)])
+    assert snaps and from_snapshots(snaps, IDS) is None
+
+
+def test_restore_after_estop_stays_latched_and_a_stopped_line_stays_stopped() -> None:
+    sc = scenario()
+    for kind, expect in ((TeleopKind.ESTOP, RobotState.HOLD), (TeleopKind.STOP, None)):
+        a = CoordinatorCore.from_scenario(sc)
+        fleet = Fleet.start(a)
+        a.on_teleop(TeleopCommand(seq=1, stamp_ns=10**9, kind=kind, value=0.0, source="t"))
+        fleet.run(2.0)
+        resume = from_snapshots(snapshots_of(fleet, fleet.outs), sc.robot_ids)
+        assert resume is not None
+        b = CoordinatorCore.resumed(a.cfg, resume)
+        assert b.estopped is (kind is TeleopKind.ESTOP)
+        assert (b.v_cmd_mps == 0.0) is (kind is TeleopKind.STOP)
+        out = fleet.step(b)
+        if expect is not None:
+            assert set(b.states.values()) == {expect}
+        assert out.references[0].u_mps == pytest.approx(0.0, abs=1e-9)
+
+
+# --- over real zenoh: liveliness in, restart from the agents' answers -----------------------------
+
+
+FLEET = "faulttest"
+
+
+@pytest.fixture
+def rerun_off(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("RERUN_ANALYTICS", "0")
+    monkeypatch.setenv("RERUN_TELEMETRY_ENABLED", "false")
+
+
+def _wait(predicate: Callable[[], bool], timeout_s: float, what: str) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not predicate():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out waiting for {what}")
+        time.sleep(0.01)
+
+
+class FakeAgents:
+    """The agents' side of the bus: liveliness tokens and the state queryables (the contract of
+    services/robot_agent/state.py), answering with whatever they are told to hold."""
+
+    def __init__(self, session: zenoh.Session) -> None:
+        self.held: dict[str, tuple[Reference | None, PathMessage | None, Roster | None]] = {}
+        self.queries = 0
+        self._session = session
+        self.tokens = {
+            rid: session.liveliness().declare_token(keys.agent_alive(FLEET, rid)) for rid in IDS
+        }
+        self._queryables = [
+            session.declare_queryable(keys.agent_state(FLEET, rid), self._answerer(rid))
+            for rid in IDS
+        ]
+
+    def _answerer(self, rid: str) -> Callable[[zenoh.Query], None]:
+        def answer(query: zenoh.Query) -> None:
+            self.queries += 1
+            ref, path, roster = self.held.get(rid, (None, None, None))
+            status = AgentStatus(
+                seq=0,
+                stamp_ns=0,
+                robot_id=rid,
+                kind="turtlebot3",
+                status=Status.STALE_REFERENCE,
+                last_s_m=0.0 if ref is None else ref.s_m,
+                pose_age_ms=0.0,
+                reference_age_ms=1e3,
+            )
+            for payload in replies(status, ref, path, roster):
+                query.reply(keys.agent_state(FLEET, rid), payload)
+
+        return answer
+
+    def close(self) -> None:
+        for q in self._queryables:
+            q.undeclare()
+        for token in self.tokens.values():
+            token.undeclare()
+
+
+def test_restart_over_zenoh_and_liveliness_loss(tmp_path: FsPath, rerun_off: None) -> None:
+    coord_port, test_port = free_ports(2)
+    sc = scenario()
+    got: queue.Queue[Message] = queue.Queue()
+    with (
+        open_session(BusConfig(listen=(endpoint(coord_port),))) as coord_session,
+        open_session(
+            BusConfig(listen=(endpoint(test_port),), connect=(endpoint(coord_port),))
+        ) as test,
+    ):
+        agents = FakeAgents(test)
+        subs = [
+            test.declare_subscriber(k, lambda s: got.put(decode_any(s.payload.to_bytes())))
+            for k in (keys.all_references(FLEET), keys.path(FLEET), keys.roster(FLEET))
+        ]
+        pose_pub = {rid: test.declare_publisher(keys.pose(FLEET, rid)) for rid in IDS}
+        tick_pub = test.declare_publisher(keys.tick(FLEET))
+        try:
+            # 1. a fresh start: the agents answer, but hold no path
+            tel = Telemetry(run_id="t", process="coordinator", rrd_path=tmp_path / "a.rrd")
+            first = CoordinatorLoop(
+                core=CoordinatorCore.from_scenario(sc),
+                session=coord_session,
+                telemetry=tel,
+                fleet=FLEET,
+            )
+            _wait(lambda: _queryables_seen(coord_session), 5.0, "the agents' queryables")
+            agents.queries = 0
+            first.start()
+            assert not first.restored and agents.queries == len(IDS)
+            fleet = Fleet.start(first.core)
+            pubs = [tick_pub, *pose_pub.values()]
+            _wait(lambda: all(p.matching_status.matching for p in pubs), 5.0, "subscribers")
+            held = _drive(first, fleet, pose_pub, tick_pub, got, ticks=range(0, 20))
+            first.close()
+            tel.close()
+            # 2. the coordinator died; the agents hold what it last sent; a new one starts
+            agents.held = {rid: (held[rid], held["path"], held["roster"]) for rid in IDS}
+            tel = Telemetry(run_id="t", process="coordinator", rrd_path=tmp_path / "b.rrd")
+            second = CoordinatorLoop(
+                core=CoordinatorCore.from_scenario(sc),
+                session=coord_session,
+                telemetry=tel,
+                fleet=FLEET,
+            )
+            second.start()
+            assert second.restored
+            assert second.core.path_id == first.core.path_id and second.core.order == IDS
+            after = _drive(second, fleet, pose_pub, tick_pub, got, ticks=range(20, 25))
+            for rid in IDS:  # continued, not restarted: next seq, next tick, no jump
+                assert after[rid].seq > held[rid].seq and after[rid].tick == 24
+                assert abs(after[rid].s_m - held[rid].s_m) < 5 * 0.25 * DT_S
+            # 3. an agent's token goes: tb3 is lost at the next tick
+            agents.tokens.pop("tb3").undeclare()
+            _wait(lambda: _alive_in_inbox(second), 5.0, "the liveliness change")
+            _drive(second, fleet, pose_pub, tick_pub, got, ticks=range(25, 27))
+            assert second.core.order == ("tb0", "tb1", "tb2")
+            assert second.core.states["tb3"] is RobotState.LOST
+            second.close()
+            tel.close()
+        finally:
+            for sub in subs:
+                sub.undeclare()
+            agents.close()
+    events = [e for e in read_recording(tmp_path / "b.rrd").text_events() if "roster" in e[1]]
+    reasons = [json.loads(text)["reason"] for _, _, text in events]
+    assert reasons == ["restored", "liveliness"]
+
+
+def _queryables_seen(session: zenoh.Session) -> bool:
+    replies_seen = list(session.get(keys.all_agent_state(FLEET), timeout=1.0))
+    return len(replies_seen) >= len(IDS)
+
+
+def _alive_in_inbox(loop: CoordinatorLoop) -> bool:
+    loop.step(0.01)  # drains the inbox: liveliness changes go to the core
+    return bool(loop.core._alive_events) or loop.core._alive.get("tb3") is False
+
+
+def _drive(
+    loop: CoordinatorLoop,
+    fleet: Fleet,
+    pose_pub: dict[str, zenoh.Publisher],
+    tick_pub: zenoh.Publisher,
+    got: queue.Queue[Message],
+    *,
+    ticks: range,
+) -> dict[str, Any]:
+    """Publish poses and ticks, step the loop until each tick's references are back; return the
+    last reference of each robot and the last path and roster seen."""
+    last: dict[str, Any] = {}
+    for k in ticks:
+        fleet.k = k
+        deadline = time.monotonic() + 20.0  # generous: a loaded 2-core machine
+        seen: set[str] = set()
+        sent_s = -math.inf
+        while len(seen) < len(loop.core.order) and time.monotonic() < deadline:
+            if not seen and time.monotonic() - sent_s > 1.0:  # (again, if a new subscriber
+                sent_s = time.monotonic()  # was not routed yet: the repeat is an old tick)
+                for rid in IDS:
+                    pose_pub[rid].put(fleet.pose_msg(rid).encode())
+                tick_pub.put(Tick(seq=k, stamp_ns=k * DT_NS, tick=k, dt_ns=DT_NS).encode())
+            loop.step(0.02)
+            while not got.empty():
+                msg = got.get_nowait()
+                if isinstance(msg, Reference):
+                    last[msg.robot_id] = msg
+                    if msg.tick == k:
+                        seen.add(msg.robot_id)
+                        pose = Pose2D(x_m=msg.x_m, y_m=msg.y_m, theta_rad=msg.theta_rad)
+                        fleet.poses[msg.robot_id] = pose  # tracked perfectly
+                elif isinstance(msg, PathMessage):
+                    last["path"] = msg
+                elif isinstance(msg, Roster):
+                    last["roster"] = msg
+        assert seen >= set(loop.core.order), f"tick {k}: references of {seen} only"
+    return last
