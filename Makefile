@@ -4,11 +4,16 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 SCENARIO ?= deploy/scenarios/tb3_conga.toml
+# The Laikago's MPC controller (the optional `laikago` extra). Its sdist bundles a pybind11 too old for
+# Python 3.11, so it is built once, against a current pybind11, into a local wheel cache.
+WHEELS   := wheels
+LAIKAGO_PKG := motion-imitation==0.0.6
+LAIKAGO_STAMP := $(VENV)/.laikago
 
 export RERUN_ANALYTICS = 0
 export RERUN_TELEMETRY_ENABLED = false
 
-.PHONY: all install lint typecheck test test-fast demo sim clean
+.PHONY: all install laikago lint typecheck test test-fast demo sim bench bench-quick clean
 
 all: test
 
@@ -24,6 +29,18 @@ $(STAMP): pyproject.toml | $(BIN)/python
 
 install: $(STAMP)
 
+$(LAIKAGO_STAMP): $(STAMP)
+	$(BIN)/python -m pip install -q "pybind11>=2.12" wheel setuptools
+	if ! ls $(WHEELS)/motion_imitation-0.0.6-*.whl >/dev/null 2>&1; then \
+	  inc=$$($(BIN)/python -c 'import pybind11; print(pybind11.get_include())') && \
+	  CFLAGS="-I$$inc" CXXFLAGS="-I$$inc" $(BIN)/python -m pip wheel -q --no-build-isolation \
+	    --no-deps -w $(WHEELS) $(LAIKAGO_PKG); \
+	fi
+	$(BIN)/python -m pip install -q --no-deps --no-index --find-links $(WHEELS) $(LAIKAGO_PKG)
+	touch $@
+
+laikago: $(LAIKAGO_STAMP)
+
 lint: install
 	$(BIN)/ruff check shared services tests
 	$(BIN)/ruff format --check shared services tests
@@ -31,10 +48,10 @@ lint: install
 typecheck: install
 	$(BIN)/mypy shared/conga
 
-test: lint typecheck
+test: lint typecheck laikago
 	$(BIN)/python -m pytest -q
 
-test-fast: install
+test-fast: install laikago
 	$(BIN)/python -m pytest -q -m "not integration"
 
 demo: install
@@ -42,6 +59,13 @@ demo: install
 
 sim: install
 	$(BIN)/conga sim $(SCENARIO)
+
+# Benchmarks (< 15 min here; bench-quick < 3 min): tables on stdout, numbers in bench/results.json.
+bench: install laikago
+	$(BIN)/conga bench
+
+bench-quick: install laikago
+	$(BIN)/conga bench --quick
 
 clean:
 	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache

@@ -1,4 +1,5 @@
-"""The `conga` command: launch a run, report on it, run a zenoh router, or simulate in-process."""
+"""The `conga` command: launch a run, report on it, run a zenoh router, simulate in-process, or
+benchmark."""
 
 from __future__ import annotations
 
@@ -46,6 +47,12 @@ def _sim(ns: argparse.Namespace) -> int:
     return 0
 
 
+def _bench(ns: argparse.Namespace) -> int:
+    from services.bench.runner import run
+
+    return run(ns)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="conga", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
@@ -60,8 +67,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     si = sub.add_parser("sim", help="the scenario in one process (kinematic unicycles, no zenoh)")
     si.add_argument("scenario", type=Path)
     si.add_argument("--duration", type=float, default=None)
+    from services.bench.runner import add_arguments as bench_arguments
+
+    bench_arguments(sub.add_parser("bench", help="benchmarks: print tables, write results.json"))
     ns = p.parse_args(argv)
-    handlers = {"launch": launch.main, "report": _report, "router": _router, "sim": _sim}
+    handlers = {
+        "launch": launch.main,
+        "report": _report,
+        "router": _router,
+        "sim": _sim,
+        "bench": _bench,
+    }
     return handlers[ns.command](ns)
 
 

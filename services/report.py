@@ -103,6 +103,20 @@ def final_order(rec: RecordingData, scenario: Scenario) -> list[str]:
     return order
 
 
+FELL = "fell"
+"""mocap_sim's fault event for a robot that fell over: ``"<robot_id> fell at <t> s ..."``."""
+
+
+def falls(rec: RecordingData, robot_ids: tuple[str, ...]) -> dict[str, float]:
+    """Sim time of each robot's fall (mocap_sim logs one event per fall; robots that stood: absent)."""
+    out: dict[str, float] = {}
+    for t, text in _events(rec, "fault"):
+        parts = text.split()
+        if len(parts) >= 2 and parts[1] == FELL and parts[0] in robot_ids:
+            out.setdefault(parts[0], t)
+    return out
+
+
 def final_roles(rec: RecordingData, scenario: Scenario) -> dict[str, str]:
     roles = {rid: ("leader" if i == 0 else "follower") for i, rid in enumerate(scenario.robot_ids)}
     for _, text in _events(rec, "roster"):
@@ -130,10 +144,16 @@ def compute_metrics(
         raise ReportError("the recording has no truth/reference series for any robot")
     roles = final_roles(rec, scenario)
     kinds = {r.robot_id: r.kind for r in scenario.robots}
+    fell = falls(rec, ids)
     robots: dict[str, Any] = {}
     for rid in ids:
         s = series[rid]
-        entry: dict[str, Any] = {"kind": kinds[rid], "final_role": roles[rid]}
+        entry: dict[str, Any] = {
+            "kind": kinds[rid],
+            "final_role": roles[rid],
+            "fell": rid in fell,
+            "fell_at_s": fell.get(rid),
+        }
         if s is not None:
             m = s.t_s >= CONVERGENCE_S
             entry.update(
@@ -159,7 +179,15 @@ def compute_metrics(
     for k, (t_ev, kind, value) in enumerate(events):
         t_next = events[k + 1][0] if k + 1 < len(events) else None
         settle = settle_time(stamps, ok, t_ev, hold_s=SETTLE_HOLD_S, t_next_event_s=t_next)
-        steering.append({"t_s": t_ev, "kind": kind, "value": value, "settle_s": settle})
+        steering.append(
+            {
+                "t_s": t_ev,
+                "kind": kind,
+                "value": value,
+                "settle_s": settle,
+                "settle_tol": _settle_tolerances(kinds),
+            }
+        )
     live_min, lost_min = separations(rec, ids)
 
     latency = (
@@ -211,11 +239,23 @@ def _ok_timeline(
     stamps = np.unique(np.concatenate([_ns(s.t_s) for _, s in present]))
     ok = np.ones(len(stamps), dtype=bool)
     for rid, s in present:
-        tol_m, tol_rad = SETTLE_TOL.get(kinds[rid], SETTLE_TOL["turtlebot3"])
+        tol_m, tol_rad = _tol(kinds[rid])
         good = (s.pos_err <= tol_m) & (s.head_err <= tol_rad)
         idx = np.searchsorted(stamps, _ns(s.t_s))
         ok[idx[~good]] = False
     return stamps * NS, ok
+
+
+def _settle_tolerances(kinds: dict[str, str]) -> dict[str, dict[str, float]]:
+    """The settle tolerance of each robot kind in the fleet (every robot is held to its kind's)."""
+    return {
+        kind: dict(zip(("pos_m", "heading_rad"), _tol(kind), strict=True))
+        for kind in sorted(set(kinds.values()))
+    }
+
+
+def _tol(kind: str) -> tuple[float, float]:
+    return SETTLE_TOL.get(kind, SETTLE_TOL["turtlebot3"])
 
 
 def _ns(t_s: np.ndarray) -> np.ndarray:
@@ -445,6 +485,12 @@ def format_table(metrics: dict[str, Any]) -> str:
             f"{f(r.get('heading_err_rms_rad'), 180 / math.pi, 2):>12} "
             f"{f(r.get('cross_track_max_m'), 100, 2):>13}"
         )
+    for rid, r in metrics["robots"].items():
+        if r.get("fell"):
+            at = r.get("fell_at_s")
+            lines.append(
+                f"FAILURE: {rid} ({r['kind']}) fell" + ("" if at is None else f" at {at:.2f} s")
+            )
     sp = metrics["spacing"]
     lines.append(
         f"gap error (target {sp['target_m']} m): rms {f(sp['gap_err_rms_m'], 100, 2)} cm, "

@@ -11,6 +11,12 @@ Per tick k (sim time t_k = k * dt, dt = 1 / [mocap] rate_hz), see the shared fle
    for the wall deadline of tick k+1 (a tick whose own work overran its period counts an overrun);
 4. hand each robot's newest command to its firmware, step physics to t_{k+1}, k += 1.
 
+Faults: ``FaultEvent`` mocap_dropout / mocap_delay on ``keys.faults`` take effect at the first tick
+stamped at or after the event (:mod:`.fault_events`), through :meth:`MocapSimLoop.inject_dropout`
+and :meth:`MocapSimLoop.inject_delay`. Bad input: garbage, oversized and other robots' commands,
+and replays (a command not newer, by (tick, seq), than the robot's last one) are dropped and
+counted, never applied and never counted as answers, late commands or latency samples.
+
 ``step()`` does at most one tick and waits at most its ``timeout_s``, so the runner can stop it
 promptly. It returns False once t_k >= duration_s, after logging the summary.
 """
@@ -27,14 +33,22 @@ import numpy as np
 import zenoh
 
 from conga import keys
-from conga.messages import DecodeError, Odometry, Pose, Tick, VelocityCommand
+from conga.messages import DecodeError, FaultEvent, Odometry, Pose, Tick, VelocityCommand
 from conga.scenario import CLOCKS, Scenario
 from conga.telemetry import Telemetry
-from services.common.bus import Mailbox, RateLimitedLog
+from services.common.bus import Mailbox, RateLimitedLog, decoding_callback
+from services.mocap_sim import fault_events
 from services.mocap_sim.config import MocapSimConfig
 from services.mocap_sim.firmware import DiffDriveFirmware
 from services.mocap_sim.noise import NS_PER_S, MocapModel, NoiseConfig
-from services.mocap_sim.robots import SPAWNERS, DrivenRobot, Pose2, check_supported, spawn_poses
+from services.mocap_sim.robots import (
+    SPAWNERS,
+    DrivenRobot,
+    Pose2,
+    check_supported,
+    has_fallen,
+    spawn_poses,
+)
 from services.mocap_sim.world import World
 
 log = logging.getLogger(__name__)
@@ -42,6 +56,8 @@ log = logging.getLogger(__name__)
 PROCESS = "mocap_sim"
 LATENCY_ENTITY = "latency/pose_to_cmd_ms"
 _COMMANDS = "commands"
+_FAULTS = "faults"
+_SMALL_MESSAGE_BYTES = 4096  # a command or fault event is ~200 bytes
 _ALIVE = "alive/"
 _COORDINATOR = "coordinator"
 _KEEP_PUBLISH_TIMES = 64
@@ -63,6 +79,10 @@ class MocapStats:
     overruns: int
     garbage_messages: int
     unknown_robot_messages: int
+    replayed_commands: int
+    fault_events: int
+    faults_applied: int
+    bad_faults: int
     latency_samples: int
     latency_p50_ms: float
     latency_p99_ms: float
@@ -72,7 +92,8 @@ class MocapStats:
             f"ticks={self.ticks} lost_commands={self.lost_commands} "
             f"late_commands={self.late_commands} deadline_misses={self.deadline_misses} "
             f"overruns={self.overruns} garbage={self.garbage_messages} "
-            f"unknown_robot={self.unknown_robot_messages} latency_ms "
+            f"unknown_robot={self.unknown_robot_messages} replayed={self.replayed_commands} "
+            f"faults={self.faults_applied} bad_faults={self.bad_faults} latency_ms "
             f"p50={self.latency_p50_ms:.2f} p99={self.latency_p99_ms:.2f} "
             f"(n={self.latency_samples})"
         )
@@ -83,6 +104,7 @@ class _Sim:
     body: DrivenRobot
     firmware: DiffDriveFirmware
     timeouts_seen: int = 0
+    fell: bool = False
 
 
 class MocapSimLoop:
@@ -141,6 +163,10 @@ class MocapSimLoop:
         self._fresh: set[str] = set()
         self._live: set[str] = set()
         self._waiting_logged = False
+        self._faults = fault_events.FaultSchedule()
+        self._faults_applied = 0
+        self._stalled_until_s: dict[str, float] = {}
+        self._fault_events = 0  # received and decoded (counted on zenoh's thread)
         # counters
         self._ticks = 0
         self._lost = 0
@@ -190,6 +216,10 @@ class MocapSimLoop:
             overruns=self._overruns,
             garbage_messages=counts.get("garbage", 0),
             unknown_robot_messages=counts.get("unknown_robot", 0),
+            replayed_commands=counts.get("old_command", 0),
+            fault_events=self._fault_events,
+            faults_applied=self._faults_applied,
+            bad_faults=counts.get("bad_fault", 0) + counts.get("decode", 0),
             latency_samples=len(self._latency_ms),
             latency_p50_ms=float(np.percentile(lat, 50)),
             latency_p99_ms=float(np.percentile(lat, 99)),
@@ -204,6 +234,12 @@ class MocapSimLoop:
         """Fault: ``delay_ms`` extra mocap latency for frames measured before ``until_s``."""
         self._model.set_extra_delay(delay_ms, until_s)
         self._telemetry.log_event("fault", f"mocap delay +{delay_ms:.1f} ms until {until_s:.3f} s")
+
+    def inject_stall(self, robot_id: str, until_s: float) -> None:
+        """Fault: ``robot_id``'s wheels are held still until sim time ``until_s`` (its agent keeps
+        commanding; its odometry sees the wheels stopped), e.g. a robot blocked by an obstacle."""
+        self._stalled_until_s[robot_id] = until_s
+        self._telemetry.log_event("fault", f"{robot_id} stalled until {until_s:.3f} s")
 
     # -- service protocol ----------------------------------------------------------------------
 
@@ -290,6 +326,12 @@ class MocapSimLoop:
             live.declare_subscriber(
                 keys.coordinator_alive(fleet), self._on_coordinator_alive, history=True
             ),
+            session.declare_subscriber(
+                keys.faults(fleet),
+                decoding_callback(
+                    FaultEvent, self._on_fault, self._problems, max_bytes=_SMALL_MESSAGE_BYTES
+                ),
+            ),
         ]
 
     def _put(self, key: str, data: bytes) -> None:
@@ -306,7 +348,7 @@ class MocapSimLoop:
         arrival_ns = time.time_ns()
         key = str(sample.key_expr)
         try:
-            cmd = VelocityCommand.decode(sample.payload.to_bytes())
+            cmd = VelocityCommand.decode(sample.payload.to_bytes(), max_bytes=_SMALL_MESSAGE_BYTES)
             robot = keys.robot_from_key(key)
         except (DecodeError, ValueError) as exc:
             self._problems.warning("garbage", "dropped a bad command on %s: %s", key, exc)
@@ -319,6 +361,10 @@ class MocapSimLoop:
             self._problems.warning("unknown_robot", "dropped a command for unknown %r", robot)
         else:
             self._mailbox.push(_COMMANDS, (cmd, arrival_ns))
+
+    def _on_fault(self, event: FaultEvent) -> None:
+        self._fault_events += 1
+        self._mailbox.push(_FAULTS, event)
 
     def _on_agent_alive(self, sample: zenoh.Sample) -> None:
         try:
@@ -405,6 +451,14 @@ class MocapSimLoop:
                     "future_tick", "%s sent tick %d during %d", rid, cmd.tick, self._tick
                 )
                 continue
+            last = self._latest.get(rid)
+            if last is not None and (cmd.tick, cmd.seq) <= (last.tick, last.seq):
+                self._problems.warning(
+                    "old_command",
+                    "dropped a replayed command of %s (tick %d seq %d; last tick %d seq %d)",
+                    rid, cmd.tick, cmd.seq, last.tick, last.seq,
+                )  # fmt: skip
+                continue
             if (
                 0 < cmd.pose_sent_wall_ns <= arrival_ns
                 and len(self._latency_ms) < _MAX_LATENCY_SAMPLES
@@ -416,10 +470,8 @@ class MocapSimLoop:
                 self._late += 1
             if cmd.tick == self._tick:
                 self._answered.add(rid)
-            last = self._latest.get(rid)
-            if last is None or cmd.tick >= last.tick:
-                self._latest[rid] = cmd
-                self._fresh.add(rid)
+            self._latest[rid] = cmd
+            self._fresh.add(rid)
 
     def _arrived_late(self, tick: int, arrival_ns: int) -> bool:
         """Whether a command for ``tick`` arrived after tick + 1 was published."""
@@ -437,7 +489,10 @@ class MocapSimLoop:
             if rid in self._fresh:
                 cmd = self._latest[rid]
                 sim.firmware.command(cmd.u_mps, cmd.omega_radps, now_s)
-            sim.body.set_wheel_targets(*sim.firmware.wheel_targets(now_s))
+            targets = sim.firmware.wheel_targets(now_s)
+            if now_s < self._stalled_until_s.get(rid, -math.inf):
+                targets = (0.0, 0.0)  # a stall fault: the wheels are blocked
+            sim.body.set_wheel_targets(*targets)
             if sim.firmware.timeout_count > sim.timeouts_seen:
                 sim.timeouts_seen = sim.firmware.timeout_count
                 log.info("%s: no command for 0.5 s, firmware stopped the wheels", rid)
@@ -454,7 +509,9 @@ class MocapSimLoop:
         now_s = stamp_ns / NS_PER_S
         tel = self._telemetry
         tel.set_time(stamp_ns)
+        self._apply_faults(stamp_ns)
         truths = {rid: sim.body.truth() for rid, sim in self._sims.items()}
+        self._report_falls(now_s)
         frames = self._model.step(k, truths)
         wall_ns = time.time_ns()
         for f in frames:
@@ -505,6 +562,34 @@ class MocapSimLoop:
         )
         self._mark_published(k)
 
+    def _apply_faults(self, stamp_ns: int) -> None:
+        """Schedule the FaultEvents that came in; start those due at this tick."""
+        for event in self._mailbox.drain(_FAULTS):
+            try:
+                fault = fault_events.parse(event, self._id_set)
+            except fault_events.FaultEventError as exc:
+                self._problems.warning("bad_fault", "dropped a fault event: %s", exc)
+                continue
+            if fault is not None and not self._faults.add(fault):
+                self._problems.warning("bad_fault", "too many pending fault events: dropped one")
+        now_s = stamp_ns / NS_PER_S
+        for fault in self._faults.due(stamp_ns):
+            if fault.until_s <= now_s:
+                self._problems.warning(
+                    "bad_fault", "dropped a %s that ended at %.3f s (now %.3f s)",
+                    fault.kind, fault.until_s, now_s,
+                )  # fmt: skip
+                continue
+            self._faults_applied += 1
+            log.info("t=%.3f s: %s %s until %.3f s", now_s, fault.kind, fault.robot_id,
+                     fault.until_s)  # fmt: skip
+            if fault.kind == fault_events.DROPOUT:
+                self.inject_dropout(fault.robot_id, fault.until_s)
+            elif fault.kind == fault_events.STALL:
+                self.inject_stall(fault.robot_id, fault.until_s)
+            else:
+                self.inject_delay(fault.delay_ms, fault.until_s)
+
     def _mark_published(self, k: int) -> None:
         now = time.monotonic()
         self._publish_wall_ns.append((k, time.time_ns()))
@@ -524,6 +609,14 @@ class MocapSimLoop:
             self._overruns += 1
             self._problems.warning("overrun", "tick %d overran its %.1f ms period", k, dt_s * 1e3)
             self._deadline_wall_s = now + dt_s
+
+    def _report_falls(self, now_s: float) -> None:
+        """A walking robot that fell is a failure of the run: say so once (the report reads it)."""
+        for rid, sim in self._sims.items():
+            if not sim.fell and has_fallen(sim.body):
+                sim.fell = True
+                log.error("%s fell over at t=%.3f s", rid, now_s)
+                self._telemetry.log_event("fault", f"{rid} fell at {now_s:.3f} s")
 
     def _finish(self, end_tick: int) -> None:
         self._finished = True

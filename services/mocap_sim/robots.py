@@ -1,6 +1,8 @@
 """The robots mocap_sim simulates: one spawner per kind (a registry, not an if/elif chain).
 
-A spawner builds a robot's body in the world and the firmware that drives it. Start poses follow
+A spawner builds a robot's body in the world and the firmware that drives it; a kind with extra
+needs (the laikago: an optional dependency and a physics rate) also has a start-up check, run by
+:func:`check_supported` so mocap_sim fails fast with a message naming the robot. Start poses follow
 the paper's initial configuration: robot i stands ``i * spacing`` behind the leader on the initial
 path, heading along it.
 """
@@ -8,7 +10,7 @@ path, heading along it.
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping
-from typing import Protocol
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 
@@ -23,11 +25,27 @@ class RobotKindError(ValueError):
 
 
 class DrivenRobot(Robot, Protocol):
-    """A simulated base the firmware drives: wheel speed targets in, encoder angles out."""
+    """A simulated base the firmware drives: wheel speed targets in, encoder angles out.
+
+    A walking robot speaks this through a virtual differential drive (see :mod:`.laikago`).
+    """
 
     def set_wheel_targets(self, left_radps: float, right_radps: float) -> None: ...
 
     def wheel_angles(self) -> tuple[float, float]: ...
+
+
+@runtime_checkable
+class CanFall(Protocol):
+    """A robot that can fall over (a walking one); a TurtleBot3 model cannot."""
+
+    @property
+    def fallen(self) -> bool: ...
+
+
+def has_fallen(body: Robot) -> bool:
+    """Whether ``body`` is a robot that can fall and has fallen (latched)."""
+    return isinstance(body, CanFall) and body.fallen
 
 
 Pose2 = tuple[float, float, float]
@@ -48,18 +66,45 @@ def _spawn_turtlebot3(
     return body, firmware
 
 
-SPAWNERS: Mapping[str, Spawner] = {"turtlebot3": _spawn_turtlebot3}
-"""Robot kinds mocap_sim can simulate (a Laikago model comes with the quadruped issue)."""
+def _spawn_laikago(
+    world: World, robot_id: str, pose: Pose2
+) -> tuple[DrivenRobot, DiffDriveFirmware]:
+    # Imported here: the quadruped needs the optional motion_imitation dependency.
+    from services.mocap_sim.laikago import Laikago, firmware_for
+
+    body = Laikago(robot_id, world.client_id, *pose, dt_s=world.dt_s)
+    return body, firmware_for(body.spec)
+
+
+def _check_laikago(scenario: Scenario, robot_id: str) -> None:
+    from services.mocap_sim.laikago import LaikagoError, check_physics_rate
+    from services.mocap_sim.locomotion import LocomotionError, check_available
+
+    try:
+        check_available()
+        check_physics_rate(scenario.run.physics_hz)
+    except (LocomotionError, LaikagoError) as exc:
+        raise RobotKindError(f"robot {robot_id!r} is a laikago: {exc}") from None
+
+
+SPAWNERS: Mapping[str, Spawner] = {"turtlebot3": _spawn_turtlebot3, "laikago": _spawn_laikago}
+"""Robot kinds mocap_sim can simulate."""
+
+_CHECKS: Mapping[str, Callable[[Scenario, str], None]] = {"laikago": _check_laikago}
+"""Start-up checks of kinds with extra needs (an optional dependency, a physics rate)."""
 
 
 def check_supported(scenario: Scenario) -> None:
-    """Raise RobotKindError naming the first robot whose kind has no simulation model."""
+    """Raise RobotKindError naming the first robot mocap_sim cannot simulate as configured."""
     for robot in scenario.robots:
         if robot.kind not in SPAWNERS:
             raise RobotKindError(
                 f"robot {robot.robot_id!r} has kind {robot.kind!r}, which mocap_sim cannot "
                 f"simulate yet (supported: {', '.join(SPAWNERS)}); change its kind in the scenario"
             )
+        check = _CHECKS.get(robot.kind)
+        if check is not None:
+            check(scenario, robot.robot_id)
 
 
 def spawn_poses(scenario: Scenario) -> dict[str, Pose2]:

@@ -2,7 +2,8 @@
 
 Covers: tick 0 waits for liveliness; the lockstep hold, timeout and dead-agent rules; physics
 (0.2 m/s for 2 s moves ~0.4 m); garbage and unknown-robot commands; the noise and latency of the
-published poses (bit-for-bit the seeded model); realtime pacing; the laikago start-up error.
+published poses (bit-for-bit the seeded model); realtime pacing; the laikago start-up error (a
+physics rate its controller cannot run at).
 """
 
 from __future__ import annotations
@@ -23,12 +24,23 @@ import pytest
 import zenoh
 
 from conga import keys
-from conga.messages import Message, Odometry, Pose, Status, Tick, VelocityCommand, decode_any
+from conga.messages import (
+    DecodeError,
+    FaultEvent,
+    Message,
+    Odometry,
+    Pose,
+    Status,
+    Tick,
+    VelocityCommand,
+    decode_any,
+)
 from conga.scenario import load
 from conga.telemetry import Telemetry, read_recording
 from services.common.bus import BusConfig, endpoint, free_ports, open_session
 from services.mocap_sim import app
 from services.mocap_sim.config import MocapSimConfig
+from services.mocap_sim.fault_events import FaultEventError, MocapFault, parse
 from services.mocap_sim.loop import LATENCY_ENTITY, MocapSimLoop
 from services.mocap_sim.noise import robot_rng
 from services.mocap_sim.robots import RobotKindError
@@ -102,7 +114,10 @@ class FakeAgent:
         key = str(sample.key_expr)
         if key == keys.command(FLEET, RID):
             return
-        msg = decode_any(sample.payload.to_bytes())
+        try:
+            msg = decode_any(sample.payload.to_bytes())
+        except DecodeError:
+            return  # the test's own garbage
         with self._lock:
             self.log.append(Received(key, msg))
         if isinstance(msg, Tick):
@@ -265,7 +280,7 @@ def test_lockstep_holds_tick_until_the_agent_answers_it(tmp_path: Path) -> None:
         for _ in range(5):
             assert loop.step(0.05)
         assert loop.tick == hold
-        agent.send(hold - 1, 0.1)  # an answer to an older tick does not release this one
+        agent.send(hold - 1, 0.1)  # a replay of tick 2's answer does not release this one
         for _ in range(3):
             assert loop.step(0.05)
         assert loop.tick == hold
@@ -275,7 +290,8 @@ def test_lockstep_holds_tick_until_the_agent_answers_it(tmp_path: Path) -> None:
         run_to_end(loop, agent)
         stats = loop.stats()
         assert (stats.ticks, stats.lost_commands, stats.deadline_misses) == (10, 0, 0)
-        assert stats.latency_samples == 11  # 10 answers plus the stale one
+        assert stats.latency_samples == 10  # the replay is not a sample either
+        assert stats.replayed_commands == 1
 
 
 def test_lockstep_timeout_counts_a_lost_command_and_moves_on(tmp_path: Path) -> None:
@@ -451,11 +467,12 @@ def test_realtime_paces_ticks_at_wall_rate(tmp_path: Path) -> None:
         assert stats.lost_commands <= stats.ticks
 
 
-def test_a_laikago_fails_fast_naming_the_robot(tmp_path: Path) -> None:
+def test_a_laikago_at_a_physics_rate_it_cannot_walk_at_fails_fast(tmp_path: Path) -> None:
+    # write_scenario runs physics at 200 Hz; the laikago's 100 Hz MPC needs >= 400 Hz.
     scenario = load(write_scenario(tmp_path, duration_s=1.0, kind="laikago"))
     telemetry = Telemetry(run_id="x", process="mocap_sim", rrd_path=None)
     try:
-        with pytest.raises(RobotKindError, match=r"robot 'r0' has kind 'laikago'"):
+        with pytest.raises(RobotKindError, match=r"robot 'r0' is a laikago: .*physics_hz >= 400"):
             MocapSimLoop(
                 scenario=scenario,
                 session=None,  # type: ignore[arg-type]  # never reached
@@ -479,3 +496,99 @@ def test_parser_has_the_mocap_options() -> None:
     assert (ns.gui, ns.lockstep_timeout_s, ns.startup_timeout_s) == (False, 2.0, 30.0)
     ns = app.build_parser().parse_args(["s.toml", "--gui", "--lockstep-timeout-s", "0.5"])
     assert MocapSimConfig.from_namespace(ns) == MocapSimConfig(gui=True, lockstep_timeout_s=0.5)
+
+
+# --- (f) faults from the injector ------------------------------------------------------------------
+
+
+def fault(kind: str, robot: str, detail: str, stamp_ns: int, seq: int = 0) -> bytes:
+    return FaultEvent(seq=seq, stamp_ns=stamp_ns, kind=kind, robot_id=robot, detail=detail).encode()
+
+
+@pytest.mark.parametrize(
+    ("kind", "robot", "detail", "expected"),
+    [
+        ("mocap_dropout", RID, '{"for_s": 0.5}', MocapFault(kind="mocap_dropout", robot_id=RID,
+         start_ns=DT_NS, for_s=0.5)),
+        ("mocap_delay", "", '{"ms": 80, "for_s": 2}', MocapFault(kind="mocap_delay", robot_id="",
+         start_ns=DT_NS, for_s=2.0, delay_ms=80.0)),
+        ("kill_agent", RID, "", None),
+        ("mocap_dropout", "r9", '{"for_s": 0.5}', "not simulated"),
+        ("mocap_dropout", "", '{"for_s": 0.5}', "not simulated"),
+        ("mocap_dropout", RID, "{", "not JSON"),
+        ("mocap_dropout", RID, "[1]", "JSON object"),
+        ("mocap_dropout", RID, '{"for_s": NaN}', "must be in"),
+        ("mocap_dropout", RID, '{"for_s": 0}', "must be > 0"),
+        ("mocap_dropout", RID, '{"for_s": true}', "expected a number"),
+        ("mocap_delay", RID, '{"ms": -5, "for_s": 1}', "must be in"),
+        ("mocap_delay", RID, '{"for_s": 1}', "expected a number"),
+    ],
+)  # fmt: skip
+def test_fault_events_are_checked(kind: str, robot: str, detail: str, expected: object) -> None:
+    event = FaultEvent(seq=0, stamp_ns=DT_NS, kind=kind, robot_id=robot, detail=detail)
+    if isinstance(expected, str):
+        with pytest.raises(FaultEventError, match=expected):
+            parse(event, {RID})
+    else:
+        assert parse(event, {RID}) == expected
+
+
+def test_fault_events_apply_at_their_stamp_and_bad_ones_are_counted(tmp_path: Path) -> None:
+    """A 0.1 s dropout at tick 10 and +60 ms of latency at tick 25 (50 Hz: 3 ticks), sent before
+    the run; then garbage, bad details, a stranger, and a replay after its window closed."""
+    with rig(write_scenario(tmp_path, duration_s=1.0), always(0.0)) as (loop, agent):
+        key = keys.faults(FLEET)
+        publisher = agent.session.declare_publisher(key)
+        # Our own everything-subscriber matches at once, so probe until the loop hears us.
+        probe = fault("kill_agent", RID, "", 0, seq=99)  # a kind mocap_sim only counts
+        deadline = time.monotonic() + WALL_LIMIT_S
+        while loop.stats().fault_events == 0:
+            assert time.monotonic() < deadline
+            publisher.put(probe)
+            time.sleep(0.05)
+        time.sleep(0.3)  # let the probes in flight land
+        probes = loop.stats().fault_events
+
+        def put(_key: str, payload: bytes) -> None:
+            publisher.put(payload)
+
+        dropout = fault("mocap_dropout", RID, '{"for_s": 0.1}', 10 * DT_NS)
+        put(key, dropout)
+        put(key, fault("mocap_delay", "", '{"ms": 60, "for_s": 0.1}', 25 * DT_NS, seq=1))
+        put(key, fault("kill_agent", RID, "", 5 * DT_NS, seq=2))  # the launcher's, not ours
+        put(key, fault("mocap_dropout", "r9", '{"for_s": 0.1}', 3 * DT_NS, seq=3))
+        put(key, fault("mocap_dropout", RID, "{", 3 * DT_NS, seq=4))
+        put(key, fault("mocap_delay", "", '{"ms": NaN, "for_s": 1}', 3 * DT_NS, seq=5))
+        put(key, fault("mocap_dropout", RID, '{"for_s": -1}', 3 * DT_NS, seq=6))
+        put(key, b"\xc1 garbage")
+        wait_for(lambda: loop.stats().fault_events == probes + 7 and loop.stats().bad_faults == 1)
+        agent.alive()
+        step_until(loop, lambda: loop.tick == 20)
+        put(key, dropout)  # a replay, after the window: nothing happens
+        wait_for(lambda: loop.stats().fault_events == probes + 8)
+        run_to_end(loop, agent)
+        stats = loop.stats()
+        log = agent.messages()
+        publisher.undeclare()
+    assert (stats.faults_applied, stats.bad_faults, stats.fault_events) == (2, 6, probes + 8)
+    published_at: dict[int, int] = {}
+    pending: list[int] = []
+    for r in log:
+        if isinstance(r.msg, Pose) and r.key == keys.pose(FLEET, RID):
+            pending.append(r.msg.tick)
+        elif isinstance(r.msg, Tick):
+            published_at.update(dict.fromkeys(pending, r.msg.tick))
+            pending = []
+    assert sorted(published_at) == [k for k in range(50) if not 10 <= k < 15]
+    late = {k: published_at[k] - k for k in published_at}
+    assert {k: late[k] for k in range(25, 33)} == {
+        25: 3,
+        26: 3,
+        27: 3,
+        28: 3,
+        29: 3,
+        30: 2,
+        31: 1,
+        32: 0,  # in order: 30 waits for 29
+    }
+    assert all(late[k] == 0 for k in published_at if not 25 <= k < 32)

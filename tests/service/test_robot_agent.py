@@ -14,7 +14,7 @@ import pytest
 import zenoh
 
 from conga import keys
-from conga.control import GAINS, TURTLEBOT3_LIMITS, Pose2D, RefState, paper_law
+from conga.control import GAINS, LAIKAGO_LIMITS, TURTLEBOT3_LIMITS, Pose2D, RefState, paper_law
 from conga.geometry import wrap
 from conga.messages import (
     AgentStatus,
@@ -353,13 +353,17 @@ def test_unknown_robot_fails_fast(caplog: pytest.LogCaptureFixture) -> None:
     assert "robot id 'r9' is not in tb3_conga.toml; known: tb0, tb1, tb2, tb3" in caplog.text
 
 
-def test_laikago_fails_fast(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+def test_a_laikago_gets_its_limits_and_the_mixed_gains_in_a_mixed_line(tmp_path: Path) -> None:
     scenario = tmp_path / "dogs.toml"
+    robots = '[[robots]]\nid = "dog0"\nkind = "laikago"\n'
+    scenario.write_text("[fleet]\nspacing_m = 1.0\nspeed_mps = 0.2\n" + robots)
+    cfg = from_scenario(load(scenario), scenario, "dog0")
+    assert (cfg.kind, cfg.limits, cfg.gains) == ("laikago", LAIKAGO_LIMITS, GAINS["laikago"])
     scenario.write_text(
-        '[fleet]\nspacing_m = 1.0\nspeed_mps = 0.2\n[[robots]]\nid = "dog0"\nkind = "laikago"\n'
+        "[fleet]\nspacing_m = 1.0\nspeed_mps = 0.2\n" + robots + '[[robots]]\nid = "tb"\n'
     )
-    assert main([str(scenario), "--robot", "dog0", "--no-rrd"]) == 2
-    assert "'laikago'" in caplog.text and "supported kinds: turtlebot3" in caplog.text
+    cfg = from_scenario(load(scenario), scenario, "dog0")
+    assert (cfg.limits, cfg.gains) == (LAIKAGO_LIMITS, GAINS["mixed"])
 
 
 def test_config_from_scenario() -> None:

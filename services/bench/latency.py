@@ -1,0 +1,79 @@
+"""Benchmark 1: the fleet's pose -> command latency against Zenoh's own floor, in one run.
+
+The floor (:mod:`.zenoh_floor`) is measured just before and just after the fleet run and pooled,
+so both see the same machine. The fleet: 4 TurtleBot3s, realtime clock; mocap_sim logs every
+command's ``now - pose.sent_wall_ns`` (``latency/pose_to_cmd_ms``). Its chain is 3 hops
+(mocap_sim -> coordinator -> agent -> mocap_sim), so it is compared with both the 2-hop ping-pong
+(the issue's target) and the 3-hop raw chain.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from services.bench import rate, zenoh_floor
+from services.bench.context import Context
+from services.bench.fleet import require
+from services.bench.table import Row, Table, load_text, percentiles
+
+NAME = "latency"
+TARGET_P50_RATIO = 1.5
+TARGET_P99_MS = 2.0
+ROBOTS = 4
+
+
+def _row(what: str, hops: int, ms: np.ndarray, floor_p50: float, chain_p50: float) -> Row:
+    p50, p90, p99 = percentiles(ms, (50, 90, 99))
+    return {
+        "path": what,
+        "hops": hops,
+        "n": len(ms),
+        "p50 ms": p50,
+        "p90 ms": p90,
+        "p99 ms": p99,
+        "max ms": float(ms.max()) if len(ms) else None,
+        "p50 / ping-pong": p50 / floor_p50,
+        "p50 / 3-hop": p50 / chain_p50,
+    }
+
+
+def run(ctx: Context) -> Table:
+    samples = ctx.pick(400, 200)
+    duration_s = ctx.pick(rate.DURATION_S, 5.0)
+    before = zenoh_floor.measure(samples=samples)
+    load = load_text()
+    rt = require(ctx.realtime(ROBOTS, duration_s))
+    after = zenoh_floor.measure(samples=samples)
+    pingpong = np.concatenate([before.pingpong_ms, after.pingpong_ms])
+    chain = np.concatenate([before.chain3_ms, after.chain3_ms])
+    pp50 = float(np.median(pingpong))
+    c50 = float(np.median(chain))
+    rows = [
+        _row("zenoh ping-pong (2 processes)", 2, pingpong, pp50, c50),
+        _row("zenoh raw chain (3 processes)", 3, chain, pp50, c50),
+        _row(f"fleet pose->cmd ({ROBOTS} TB3, realtime)", 3, rt.latency_ms, pp50, c50),
+    ]
+    fleet_row = rows[-1]
+    ratio, p99 = fleet_row["p50 / ping-pong"], fleet_row["p99 ms"]
+    sizes = before.sizes
+    notes = [
+        f"payloads: Pose {sizes['pose']} B, Reference {sizes['reference']} B, "
+        f"VelocityCommand {sizes['command']} B; peer mode, loopback, deploy/zenoh/peer.json5",
+        f"target p50 <= {TARGET_P50_RATIO}x raw round trip: {ratio:.1f}x -> "
+        + ("met" if ratio <= TARGET_P50_RATIO else f"NOT met (by {ratio / TARGET_P50_RATIO:.1f}x)")
+        + f"; against the 3-hop raw chain: {fleet_row['p50 / 3-hop']:.1f}x",
+        f"target p99 <= {TARGET_P99_MS} ms: {p99:.2f} ms -> "
+        + ("met" if p99 <= TARGET_P99_MS else f"NOT met (by {p99 / TARGET_P99_MS:.1f}x)"),
+        f"a raw zenoh echo process spends {np.median([before.echo_cpu_us, after.echo_cpu_us]):.0f}"
+        " us of CPU per message it receives and puts (all its threads, /proc); "
+        f"fleet run: {rt.mocap.get('ticks', 0):.0f} ticks, "
+        f"{100 * rt.miss_fraction():.1f} % of commands missed their deadline, "
+        f"{100 * rt.overrun_fraction():.1f} % of ticks overran; {load} during the fleet run",
+    ]
+    return Table(
+        name=NAME,
+        title="1. Latency: fleet pose->command vs Zenoh's floor (same run)",
+        columns=tuple(rows[0]),
+        rows=rows,
+        notes=notes,
+    )

@@ -1,0 +1,77 @@
+"""Benchmark 4: lockstep speed, simulated seconds per wall second (4 TurtleBot3s; mixed fleet).
+
+Wall time is the ticking window (first to last Tick at an observer peer), so process start-up and
+the report are not in it. CPU per tick is every fleet process's CPU over that window per tick.
+"""
+
+from __future__ import annotations
+
+import math
+
+from services.bench import fleet
+from services.bench.context import Context, lockstep
+from services.bench.fleet import FleetResult
+from services.bench.procstat import MACHINE
+from services.bench.table import Row, Table
+
+NAME = "lockstep"
+MIXED = fleet.SCENARIOS / "mixed_conga.toml"
+
+
+TB3_S = 10.0
+MIXED_S = 8.0
+
+
+def tb3_run(ctx: Context) -> FleetResult:
+    """The 4-TurtleBot3 demo scenario, lockstep (shared with the distribution and laws benchmarks)."""
+    data = fleet.with_robots(fleet.load_template(), 4)
+    return ctx.fleet("ls4", data, lockstep(ctx.pick(TB3_S, 4.0)))
+
+
+def mixed_run(ctx: Context) -> FleetResult:
+    """The mixed fleet's scenario, lockstep (shared with the laws benchmark)."""
+    return ctx.fleet("ls-mixed", fleet.load_template(MIXED), lockstep(ctx.pick(MIXED_S, 3.0)))
+
+
+def per_tick_ms(result: FleetResult) -> tuple[float, float]:
+    """(wall ms per tick, fleet CPU ms per tick) over the ticking window."""
+    ticks = len(result.tick_wall_ns)
+    if ticks < 2 or not math.isfinite(result.ticking_s):
+        return math.nan, math.nan
+    wall = 1e3 * result.ticking_s / (ticks - 1)
+    cpu_pct = sum(u.cpu_pct for k, u in result.usage.items() if k != MACHINE)
+    return wall, wall * cpu_pct / 100.0
+
+
+def row(label: str, result: FleetResult) -> Row:
+    wall_ms, cpu_ms = per_tick_ms(result)
+    sim_s = result.mocap.get("sim_end_s", math.nan)
+    ok = result.ok
+    return {
+        "fleet": label,
+        "robots": result.robots if ok else None,
+        "sim s": sim_s if ok else None,
+        "wall s (ticking)": result.ticking_s if ok else None,
+        "sim s / wall s": sim_s / result.ticking_s if ok and result.ticking_s else None,
+        "wall ms/tick": wall_ms if ok else None,
+        "CPU ms/tick": cpu_ms if ok else None,
+        "lost cmds": result.mocap.get("lost_commands") if ok else None,
+        "status": "ok" if ok else f"failed (exit {result.returncode}): {result.run_dir}",
+    }
+
+
+def run(ctx: Context) -> Table:
+    rows = [row("4 TurtleBot3 (tb3_conga)", tb3_run(ctx))]
+    notes = []
+    if MIXED.exists():
+        rows.append(row("mixed (mixed_conga: 2 TB3 + 2 Laikago)", mixed_run(ctx)))
+    else:
+        notes.append(f"{MIXED.name} not present when this ran: no mixed-fleet row")
+    notes.append(f"{rows[0]['fleet']}: {ctx.runs['ls4'].load_before} at start")
+    return Table(
+        name=NAME,
+        title="4. Lockstep speed (simulated seconds per wall second)",
+        columns=tuple(rows[0]),
+        rows=rows,
+        notes=notes,
+    )

@@ -1,0 +1,151 @@
+"""`conga bench`: the quick latency pair runs for real and its output is well formed (the numbers are
+not asserted: timings belong in the tables, not in tests); the bench's pure helpers behave."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import tomllib
+from pathlib import Path
+
+import pytest
+
+from conga.scenario import parse
+from services.bench import fleet
+from services.bench.procstat import ProcSample, window_usage
+from services.bench.profile import summarize
+from services.bench.table import Table, format_table
+
+LATENCY_COLUMNS = ["path", "hops", "n", "p50 ms", "p90 ms", "p99 ms", "max ms"]
+
+
+def _run_bench(tmp_path: Path, *args: str, timeout_s: float = 300.0) -> tuple[int, str]:
+    env = dict(os.environ, RERUN_ANALYTICS="0", RERUN_TELEMETRY_ENABLED="false")
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "services.cli", "bench", *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        env=env,
+    )
+    try:
+        out, _ = proc.communicate(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        proc.send_signal(signal.SIGTERM)  # the bench stops its fleet run on SIGTERM
+        try:
+            out, _ = proc.communicate(timeout=60)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            out, _ = proc.communicate()
+        pytest.fail(f"conga bench did not finish in {timeout_s} s:\n{out}")
+    return proc.returncode, out
+
+
+@pytest.mark.integration
+def test_quick_latency_pair_is_well_formed(tmp_path: Path) -> None:
+    out_json = tmp_path / "results.json"
+    code, out = _run_bench(
+        tmp_path, "--quick", "--only", "latency", "--out", str(out_json),
+        "--work-dir", str(tmp_path / "work"),
+    )  # fmt: skip
+    assert code == 0, out
+    doc = json.loads(out_json.read_text())
+    assert {"date", "machine", "mode", "load_at_start", "load_at_end", "wall_s"} <= set(doc)
+    assert doc["mode"] == "quick" and doc["failed"] == []
+    (table,) = doc["tables"]
+    assert table["name"] == "latency"
+    assert table["columns"][: len(LATENCY_COLUMNS)] == LATENCY_COLUMNS
+    paths = [r["path"] for r in table["rows"]]
+    assert [p.split()[0] for p in paths] == ["zenoh", "zenoh", "fleet"]
+    for row in table["rows"]:
+        assert set(row) == set(table["columns"])
+        assert isinstance(row["n"], int) and row["n"] > 0, row  # something was measured
+        for col in ("p50 ms", "p90 ms", "p99 ms", "max ms", "p50 / ping-pong", "p50 / 3-hop"):
+            assert isinstance(row[col], float) and math.isfinite(row[col]), (col, row)
+    assert any("target p50" in n for n in table["notes"])
+    assert any("target p99" in n for n in table["notes"])
+    # The printed table is the JSON's: a Markdown table with one line per row.
+    lines = [ln for ln in out.splitlines() if ln.startswith("| ")]
+    assert len(lines) == 1 + len(table["rows"])
+    assert len({ln.count("|") for ln in lines}) == 1
+    assert table["title"] in out
+
+
+def test_scenario_template_round_trips_through_toml(tmp_path: Path) -> None:
+    data = fleet.patched(
+        fleet.with_robots(fleet.load_template(), 6, law="frenet"),
+        fleet={"propagation": "time"},
+        faults={"events": [{"t_s": 3.0, "kind": "stall", "robot": "tb1", "for_s": 3.0}]},
+    )
+    path = fleet.write_scenario(tmp_path, "big", data)
+    back = tomllib.loads(path.read_text())
+    assert back["name"] == "big"
+    assert [r["id"] for r in back["robots"]] == [f"tb{i}" for i in range(6)]
+    assert back["fleet"]["propagation"] == "time"
+    assert back["teleop"]["script"] == fleet.load_template()["teleop"]["script"]
+    scenario = parse(back, name="big")
+    assert scenario.robot_ids == tuple(f"tb{i}" for i in range(6))
+    assert {r.law for r in scenario.robots} == {"frenet"}
+    assert [(f.kind, f.robot_id) for f in scenario.faults] == [("stall", "tb1")]
+
+
+def test_window_usage_is_cpu_time_over_wall_time() -> None:
+    samples = [ProcSample(t_s=t, cpu_s=0.25 * t, rss_mb=100.0 + t) for t in range(11)]
+    cpu, rss = window_usage(samples, 2.0, 6.0) or (0.0, 0.0)
+    assert cpu == pytest.approx(25.0) and rss == pytest.approx(106.0)
+    assert window_usage(samples, 20.0, 30.0) is None
+
+
+def test_profile_summary_categorizes_by_the_innermost_frame(tmp_path: Path) -> None:
+    raw = tmp_path / "p.txt"
+    raw.write_text(
+        "main (a.py:1);Telemetry.log_truth (conga/telemetry.py:9) 30\n"
+        "main (a.py:1);World.step (services/mocap_sim/world.py:130) 50\n"
+        "main (a.py:1);World.step (services/mocap_sim/world.py:130);f (numpy/core/x.py:3) 10\n"
+        "main (a.py:1);Mailbox.wait (services/common/bus.py:180);Condition.wait (threading.py:331) 10\n"
+    )
+    s = summarize(raw, process="mocap_sim", rate_hz=100.0, duration_s=1.0)
+    assert s.samples == 100 and s.active == 90
+    assert s.busy_pct == pytest.approx(90.0)
+    assert s.categories["physics (pybullet)"] == pytest.approx(100 * 60 / 90)
+    assert s.categories["telemetry (rerun)"] == pytest.approx(100 * 30 / 90)
+    assert s.top_leaves[0] == ("World.step", pytest.approx(100 * 60 / 90))
+
+
+def test_table_prints_as_markdown_with_missing_cells() -> None:
+    t = Table(
+        name="x",
+        title="T",
+        columns=("what", "ms"),
+        rows=[{"what": "a", "ms": 1.234}, {"what": "b|c", "ms": None}],
+    )
+    text = format_table(t)
+    assert "| a    | 1.23 |" in text and "| b/c  |    - |" in text
+    assert t.to_json()["rows"][1]["ms"] is None
+
+
+def test_a_stall_fault_reaches_mocap_sim_as_a_timed_stall() -> None:
+    """The claim benchmark's disturbance: scenario -> launcher FaultEvent -> mocap_sim's schedule."""
+    from conga.messages import FaultEvent
+    from services import faults
+    from services.mocap_sim import fault_events
+
+    data = fleet.patched(
+        fleet.with_robots(fleet.load_template(), 3),
+        faults={"events": [{"t_s": 3.0, "kind": "stall", "robot": "tb1", "for_s": 2.5}]},
+    )
+    (spec,) = parse(data, name="stall").faults
+    # What the launcher publishes for a kind it does not execute itself.
+    event = FaultEvent(
+        seq=0, stamp_ns=3_000_000_000, kind=spec.kind, robot_id=spec.robot_id,
+        detail=faults.mocap_detail(spec),
+    )  # fmt: skip
+    fault = fault_events.parse(event, {"tb0", "tb1", "tb2"})
+    assert fault is not None and fault.kind == fault_events.STALL
+    assert (fault.robot_id, fault.until_s) == ("tb1", pytest.approx(5.5))
+    with pytest.raises(fault_events.FaultEventError):
+        fault_events.parse(event, {"tb0"})
