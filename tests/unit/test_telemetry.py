@@ -368,7 +368,7 @@ def test_bad_inputs_fail_fast_with_named_error(tmp_path: pathlib.Path) -> None:
     finally:
         tel.close()
     with pytest.raises(tm.TelemetryError, match="viewer_url"):
-        tm.Telemetry(run_id=RUN_ID, process="p", rrd_path=None, viewer_url="http://0.0.0.0:1")
+        tm.Telemetry(run_id=RUN_ID, process="p", rrd_path=None, viewer_url="http://127.0.0.1:1")
     (tmp_path / "garbage.rrd").write_bytes(b"not an rrd")
     with pytest.raises(tm.TelemetryError, match="cannot read"):
         tm.read_recording(tmp_path / "garbage.rrd")
