@@ -1,7 +1,7 @@
 """Benchmark 6: the paper's claim, spatial vs time propagation under the same disturbances.
 
 Three disturbances on a straight line of 4 TurtleBot3s (1 m, 0.18 m/s), each in its own run,
-starting at t = 3 s: the leader stalls 3 s, the leader drives at 50 % speed for 5 s (a teleop
+starting at t = 2.5 s: the leader stalls 3 s, the leader drives at 50 % speed for 5 s (a teleop
 speed command and its undo), the second robot (a middle one) stalls 3 s. A stall blocks the
 robot's wheels in PyBullet (FaultEvent ``stall``; its agent keeps commanding). Each runs with
 ``propagation = "spatial"`` and ``"time"``, in PyBullet (the lockstep fleet) and kinematically
@@ -28,10 +28,10 @@ from services.bench.fleet import FleetResult
 from services.bench.table import Row, Table
 
 NAME = "claim"
-T0_S = 3.0
+T0_S = 2.5
 STALL_S = 3.0
 SLOW_S = 5.0
-DURATION_S = 10.0
+DURATION_S = 9.0
 SETTLED_S = 2.0
 IDS = ("tb0", "tb1", "tb2", "tb3")
 MODES = ("spatial", "time")
