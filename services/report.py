@@ -93,12 +93,8 @@ def steering_events(rec: RecordingData) -> list[tuple[float, str, float]]:
 def final_order(rec: RecordingData, scenario: Scenario) -> list[str]:
     """The line order of the last roster change (the scenario's order if it never changed)."""
     order = list(scenario.robot_ids)
-    for _, text in _events(rec, "roster"):
-        try:
-            roster = json.loads(text)
-        except json.JSONDecodeError:
-            continue
-        if isinstance(roster, dict) and isinstance(roster.get("order"), list):
+    for _, roster in _rosters(rec):
+        if isinstance(roster.get("order"), list):
             order = [str(r) for r in roster["order"]]
     return order
 
@@ -119,13 +115,8 @@ def falls(rec: RecordingData, robot_ids: tuple[str, ...]) -> dict[str, float]:
 
 def final_roles(rec: RecordingData, scenario: Scenario) -> dict[str, str]:
     roles = {rid: ("leader" if i == 0 else "follower") for i, rid in enumerate(scenario.robot_ids)}
-    for _, text in _events(rec, "roster"):
-        try:
-            roster = json.loads(text)
-        except json.JSONDecodeError:
-            continue
-        states = roster.get("states", {}) if isinstance(roster, dict) else {}
-        for rid, state in states.items():
+    for _, roster in _rosters(rec):
+        for rid, state in roster.get("states", {}).items():
             if rid in roles:
                 roles[rid] = {"leader": "leader", "lost": "lost"}.get(state, "follower")
     return roles
@@ -262,30 +253,30 @@ def _ns(t_s: np.ndarray) -> np.ndarray:
     return np.round(t_s * 1e9).astype(np.int64)
 
 
-def lost_times(rec: RecordingData) -> dict[str, float]:
-    """First time each robot was declared lost (roster events)."""
-    out: dict[str, float] = {}
+def _rosters(rec: RecordingData) -> list[tuple[float, dict[str, Any]]]:
+    """(t_s, roster) of every roster change the coordinator logged (JSON events)."""
+    out = []
     for t, text in _events(rec, "roster"):
         try:
-            states = json.loads(text).get("states", {})
-        except (json.JSONDecodeError, AttributeError):
+            roster = json.loads(text)
+        except json.JSONDecodeError:
             continue
-        for rid, state in states.items():
-            if state == "lost" and rid not in out:
-                out[rid] = t
+        if isinstance(roster, dict):
+            out.append((t, roster))
     return out
+
+
+def lost_times(rec: RecordingData) -> dict[str, float]:
+    """First time each robot was declared lost (roster events)."""
+    return {rid: spans[0][0] for rid, spans in _lost_intervals(rec).items()}
 
 
 def _lost_intervals(rec: RecordingData) -> dict[str, list[tuple[float, float]]]:
     """Per robot, the [start, end) intervals during which the roster said it was lost."""
     spans: dict[str, list[tuple[float, float]]] = {}
     open_at: dict[str, float] = {}
-    for t, text in _events(rec, "roster"):
-        try:
-            states = json.loads(text).get("states", {})
-        except (json.JSONDecodeError, AttributeError):
-            continue
-        for rid, state in states.items():
+    for t, roster in _rosters(rec):
+        for rid, state in roster.get("states", {}).items():
             if state == "lost" and rid not in open_at:
                 open_at[rid] = t
             elif state != "lost" and rid in open_at:
