@@ -33,7 +33,6 @@ DOWN = (2, 1)
 MAX_MISS = 0.01
 MAX_GAP_ERR_M = 0.05
 COST_SIZES = (4, 8)
-BIG = COST_SIZES[-1]
 PROFILE_RATE_HZ = 100
 PROFILED = ("mocap_sim", "coordinator", "robot_agent_tb1")
 TICK_MS = 1000.0 / 120.0
