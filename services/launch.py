@@ -197,6 +197,8 @@ class Launch:
         try:
             metrics = report(self.run_dir, clock=self.clock)
             print(format_table(metrics))
+            if any(r.get("fell") for r in metrics["robots"].values()):
+                code = 1  # a fallen robot is a failed run, not only a line in the table
             print(f"run dir: {self.run_dir}  (replay: rerun {self.run_dir / 'recording.rrd'})")
         except (ReportError, TelemetryError) as exc:
             print(f"report failed: {exc}")
