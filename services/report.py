@@ -29,6 +29,7 @@ SETTLE_HOLD_S = 1.0
 # Settle tolerances per robot kind (a walking body sways: the quadruped issue sets 5 cm / 0.1 rad).
 SETTLE_TOL: dict[str, tuple[float, float]] = {"turtlebot3": (0.02, 0.05), "laikago": (0.05, 0.1)}
 NS = 1e-9
+GAP_TOL_M = 0.05  # a gap counts as closed within this of the spacing (the fleet issue's gap bar)
 
 
 class ReportError(RuntimeError):
@@ -208,7 +209,7 @@ def compute_metrics(
         "min_separation_m": live_min,
         "min_distance_to_lost_m": lost_min,
         "steering_events": steering,
-        "faults": fault_metrics(rec, faults or [], series, kinds),
+        "faults": fault_metrics(rec, faults or [], series, kinds, spacing_m=scenario.fleet.spacing_m),
         "latency_ms": {
             "pose_to_cmd_p50": percentile(latency, 50),
             "pose_to_cmd_p99": percentile(latency, 99),
@@ -227,6 +228,8 @@ def _ok_timeline(
     robot (no more references) does not hold the others' settle time hostage.
     """
     present = [(rid, s) for rid, s in series.items() if s is not None]
+    if not present:
+        return np.zeros(0), np.zeros(0, dtype=bool)
     stamps = np.unique(np.concatenate([_ns(s.t_s) for _, s in present]))
     ok = np.ones(len(stamps), dtype=bool)
     for rid, s in present:
@@ -333,12 +336,16 @@ def fault_metrics(
     faults: list[dict[str, Any]],
     series: dict[str, RobotSeries | None],
     kinds: dict[str, str],
+    *,
+    spacing_m: float,
 ) -> list[dict[str, Any]]:
     """detected_s (until the roster changed, or for a coordinator loss until every robot's command
-    was zero) and recovered_s (until every remaining robot is back within the settle tolerance for
-    1 s) per executed fault."""
+    was zero), recovered_s (until every remaining robot is back within the settle tolerance for
+    1 s) and gap_closed_s (until every gap of the line is within GAP_TOL_M of the spacing for 1 s)
+    per executed fault."""
     lost = lost_times(rec)
     stamps, ok = _ok_timeline(series, kinds)
+    gap_stamps, gap_ok = _gap_timeline(rec, spacing_m)
     roster_changes = [t for t, _ in _events(rec, "roster")]
     out = []
     for k, f in enumerate(faults):
@@ -359,8 +366,25 @@ def fault_metrics(
         elif f["kind"] in ("kill_coordinator", "restart_coordinator"):
             detected = _all_stopped_after(rec, kinds, t0)
         recovered = settle_time(stamps, ok, t0, hold_s=SETTLE_HOLD_S, t_next_event_s=t_next)
-        out.append({**f, "detected_s": detected, "recovered_s": recovered})
+        closed = settle_time(gap_stamps, gap_ok, t0, hold_s=SETTLE_HOLD_S, t_next_event_s=t_next)
+        out.append(
+            {**f, "detected_s": detected, "recovered_s": recovered, "gap_closed_s": closed}
+        )
     return out
+
+
+def _gap_timeline(rec: RecordingData, spacing_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per coordinator stamp (s): whether every gap it logged (the followers of the line then)
+    was within GAP_TOL_M of the spacing."""
+    bad: dict[int, bool] = {}
+    for entity in rec.series_entities():
+        if not entity.startswith("spacing/"):
+            continue
+        t_ns, gap = rec.series(entity)
+        for t, g in zip(t_ns.tolist(), (np.abs(gap - spacing_m) > GAP_TOL_M).tolist(), strict=True):
+            bad[t] = bad.get(t, False) or g
+    keys = sorted(bad)
+    return np.array(keys, dtype=float) * NS, np.array([not bad[t] for t in keys], dtype=bool)
 
 
 def _all_stopped_after(rec: RecordingData, kinds: dict[str, str], t0: float) -> float | None:
@@ -495,7 +519,8 @@ def format_table(metrics: dict[str, Any]) -> str:
     for fault in metrics["faults"]:
         lines.append(
             f"fault {fault['kind']} {fault.get('robot', '')} @{fault['t_s']:.1f}s: "
-            f"detected {f(fault['detected_s'], 1, 3)} s, recovered {f(fault['recovered_s'], 1, 2)} s"
+            f"detected {f(fault['detected_s'], 1, 3)} s, recovered {f(fault['recovered_s'], 1, 2)} s, "
+            f"gaps closed {f(fault.get('gap_closed_s'), 1, 2)} s"
         )
     if metrics.get("min_distance_to_lost_m") is not None:
         lines.append(f"min distance to a lost robot {metrics['min_distance_to_lost_m']:.3f} m")

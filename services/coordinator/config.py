@@ -75,6 +75,15 @@ class CoordinatorConfig:
     # --- restart ---
     restore_timeout_s: float = 2.0
     """Wall time a (re)starting coordinator waits for the agents' state answers."""
+    # --- closing a gap ---
+    close_rate_mps: float = 0.08
+    """How fast a gap (a lost robot) closes: while one is open the leader slows so the robots
+    behind it have this much speed above the line (0: it never slows; gaps close with the speed
+    the robots have spare above V_cmd, ~0.03 m/s for TurtleBot3s at 0.18 m/s)."""
+    close_reserve_mps: float = 0.03
+    """Speed a closing robot keeps in reserve to catch up its own tracking error."""
+    line_accel_mps2: float = 0.1
+    """How fast the line's speed changes when it slows for a gap and speeds up again."""
     limits: Mapping[str, Limits] = field(default_factory=dict)
     """Each robot's speed limits (by kind), for how fast it can close a gap in a bend."""
 
@@ -96,7 +105,11 @@ class CoordinatorConfig:
             raise CoordinatorError(f"robot_ids: duplicates in {list(self.robot_ids)}")
         if not (math.isfinite(self.speed_mps) and self.speed_mps >= 0.0):
             raise CoordinatorError(f"speed_mps: must be finite and >= 0, got {self.speed_mps}")
-        skip = {"robot_ids", "propagation", "speed_mps", "replan", "limits"}
+        skip = {"robot_ids", "propagation", "speed_mps", "replan", "limits", "close_rate_mps"}
+        if not (math.isfinite(self.close_rate_mps) and self.close_rate_mps >= 0.0):
+            raise CoordinatorError(
+                f"close_rate_mps: must be finite and >= 0, got {self.close_rate_mps}"
+            )
         for f in fields(self):
             if f.name in skip:
                 continue
@@ -111,7 +124,7 @@ class CoordinatorConfig:
         fleet = scenario.fleet
         top = min(_SPEED_MAX_MPS.get(r.kind, math.inf) for r in scenario.robots)
         lo, hi = _SPACING_RATE_MPS
-        rate = min(hi, max(lo, _HEADROOM_SHARE * (top - fleet.speed_mps)))
+        rate = max(fleet.close_rate_mps, min(hi, max(lo, _HEADROOM_SHARE * (top - fleet.speed_mps))))
         return cls(
             robot_ids=scenario.robot_ids,
             propagation=PropagationConfig(
@@ -127,6 +140,7 @@ class CoordinatorConfig:
             goal_m=scenario.path.goal_m,
             bend_m=scenario.path.bend_m,
             clearance_m=fleet.clearance_m,
+            close_rate_mps=fleet.close_rate_mps,
             widen_tol_m=_WIDEN_TOL_M + _WIDEN_NOISE_SHARE * scenario.mocap.noise_std_m,
             limits={r.robot_id: _LIMITS[r.kind] for r in scenario.robots if r.kind in _LIMITS},
         )

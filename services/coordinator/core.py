@@ -75,6 +75,7 @@ _MAX_COAST_MPS = 0.3  # a lost robot's velocity estimate is clipped to this (noi
 _MEDIAN_POSES = 15
 _CLOSE_LOOKAHEAD_M = 0.5  # offsets stop slewing when the path this far ahead bends tightly
 _CLOSE_MARGIN_MPS = 0.005
+_CLOSE_TOL_M = 0.02  # a follower this much further back than its place makes the line wait
 _RESTORED = "restored"
 
 
@@ -106,6 +107,8 @@ class TickOutput:
     gaps_m: Mapping[str, float]
     """Per follower: measured arc-length gap to the robot ahead of it."""
     v_cmd_mps: float
+    v_line_mps: float
+    """The leader's reference speed: ``v_cmd_mps``, less while the line waits for a gap to close."""
 
 
 class CoordinatorCore:
@@ -125,6 +128,7 @@ class CoordinatorCore:
         self._order: tuple[str, ...] = ()
         self._states: dict[str, RobotState] = {}
         self._speed_mps = cfg.speed_mps
+        self._v_line: float | None = None  # the leader's reference speed while the line waits
         self._stopped = False
         self._estop = False
         self._queue: deque[TeleopCommand] = deque()
@@ -179,6 +183,10 @@ class CoordinatorCore:
         core._stopped = resume.stopped
         if resume.speed_mps is not None:
             core._speed_mps = resume.speed_mps
+        if resume.order and resume.order[0] in resume.references:
+            u_lead = resume.references[resume.order[0]].u_mps
+            if 0.0 < u_lead < core.v_cmd_mps:
+                core._v_line = u_lead  # it was waiting for a gap: carry on from that speed
         core._s_meas = {rid: ref.s_m for rid, ref in resume.references.items()}
         core._order = resume.order
         core._waiting = set(resume.waiting)
@@ -486,6 +494,7 @@ class CoordinatorCore:
                 for a, b in zip(self._order, self._order[1:], strict=False)
             },
             v_cmd_mps=self.v_cmd_mps,
+            v_line_mps=0.0 if self._estop else self._line_speed_now(),
         )
 
     # --- messages --------------------------------------------------------------------------------
@@ -714,12 +723,22 @@ class CoordinatorCore:
     def _propagate(self, dt_s: float, caps: Mapping[str, float]) -> list[RobotReference]:
         # A joining robot keeps the gap it joined with (it first has to get onto the path at its
         # own pace); it closes up to its place in the line only once it follows. Elsewhere a
-        # gap closes only as fast as the path just ahead lets the robot go faster than V_cmd
-        # (a TurtleBot3's wheel limit: u <= 0.22 / (1 + 0.08 |kappa|)), else it falls behind.
+        # gap closes only as fast as the path just ahead lets the robot go faster than the line
+        # (a TurtleBot3's wheel limit: u <= 0.22 / (1 + 0.08 |kappa|)), else it falls behind; so
+        # while one is open the line waits (see _line_speed).
         spacing, targets = self.cfg.propagation.spacing_m, {}
-        for i, (rid, off, rate) in enumerate(
-            zip(self._prop.order, self._prop.offset_m, self._closing_rates(), strict=True)
-        ):
+        order, offsets = self._prop.order, self._prop.offset_m
+        limits = self._speed_limits_ahead()
+        closing = [
+            i
+            for i in range(1, len(order))
+            if order[i] not in self._joining and offsets[i] - i * spacing > _CLOSE_TOL_M
+        ]
+        # The line waits for the closing robots' straight-road speed; a bend they are in only
+        # slows their closing for a while (the clamp below), not the whole line.
+        v_line = self._line_speed(dt_s, [self.cfg.speed_limit_mps(order[i], 0.0) for i in closing])
+        for i, (rid, off, top) in enumerate(zip(order, offsets, limits, strict=True)):
+            rate = max(0.0, top - v_line - _CLOSE_MARGIN_MPS)
             if rid in self._joining:
                 targets[rid] = off
             elif rate < self.cfg.propagation.spacing_rate_mps:
@@ -729,7 +748,7 @@ class CoordinatorCore:
             self._prop,
             self._path,
             self._s_meas,
-            v_cmd_mps=self.v_cmd_mps,
+            v_cmd_mps=v_line,
             dt_s=dt_s,
             cfg=self.cfg.propagation,
             caps_m=caps or None,
@@ -737,19 +756,42 @@ class CoordinatorCore:
         )
         return refs
 
-    def _closing_rates(self) -> list[float]:
-        """Per robot of the line: how fast (above V_cmd) it can close a gap on the path ahead."""
+    def _line_speed(self, dt_s: float, closing_limits: Sequence[float]) -> float:
+        """The leader's reference speed: V_cmd, or lower while robots behind close a gap.
+
+        A gap (a lost robot, a rejoined one closing up) closes at the offsets' slew rate
+        (``spacing_rate_mps``, at least ``close_rate_mps``): the line slows to leave the closing
+        robots that much speed above it plus ``close_reserve_mps`` to catch up their own
+        tracking errors. The speed changes at ``line_accel_mps2`` at most (no jump).
+        ``close_rate_mps = 0``: the line never slows.
+        """
+        v_cmd = self.v_cmd_mps
+        target = v_cmd
+        if closing_limits and self.cfg.close_rate_mps > 0.0:
+            rate = self.cfg.propagation.spacing_rate_mps
+            room = min(closing_limits) - rate - self.cfg.close_reserve_mps
+            target = min(v_cmd, max(0.0, room))
+        if self._v_line is None and target >= v_cmd:
+            return v_cmd  # not waiting: teleop speed changes apply as they come
+        prev = v_cmd if self._v_line is None else self._v_line
+        step = self.cfg.line_accel_mps2 * dt_s
+        v = min(v_cmd, prev + float(np.clip(target - prev, -step, step)))
+        # Back at V_cmd (or stopped by teleop): no longer waiting.
+        self._v_line = None if v >= v_cmd or v_cmd == 0.0 else v
+        return v
+
+    def _line_speed_now(self) -> float:
+        return self.v_cmd_mps if self._v_line is None else self._v_line
+
+    def _speed_limits_ahead(self) -> list[float]:
+        """Per robot of the line: the fastest it can drive on the path just ahead of it."""
         order = self._prop.order
         if not order:
             return []
         ahead = np.linspace(0.0, _CLOSE_LOOKAHEAD_M, 11)
         s = np.array(self._prop.s_ref_m)[:, None] + ahead[None, :]
         kappa = np.max(np.abs(self._path.curvature(s)), axis=1)
-        v = self.v_cmd_mps + _CLOSE_MARGIN_MPS
-        return [
-            max(0.0, self.cfg.speed_limit_mps(rid, float(k)) - v)
-            for rid, k in zip(order, kappa, strict=True)
-        ]
+        return [self.cfg.speed_limit_mps(rid, float(k)) for rid, k in zip(order, kappa, strict=True)]
 
     def _hold(self) -> list[RobotReference]:
         """Estop: every reference at the robot's measured s, at rest.

@@ -224,6 +224,7 @@ class CoordinatorLoop:
         for rid, gap_m in out.gaps_m.items():
             tm.log_gap(rid, gap_m)
         tm.log_scalar("teleop/v_cmd", out.v_cmd_mps)
+        tm.log_scalar("fleet/v_line", out.v_line_mps)
         for event in out.events:
             tm.log_event(event.category, event.text)
             log.info("t=%.3f s %s: %s", out.stamp_ns * 1e-9, event.category, event.text)

@@ -8,14 +8,16 @@ path, not with time. Per step, for a fleet ordered leader first:
   stall); with ``lead_waits`` a reference that is already further ahead (a follower just promoted)
   waits instead of jumping back;
 * follower ``i``'s reference is ``s_leader_measured - offset_i``; the offset slews at a bounded rate
-  towards ``i * spacing`` (so a re-ordered fleet moves to its new spacing without a jump), and a
-  predecessor guard keeps it at least ``d_min_m`` behind the measured ``s`` of the robot ahead;
+  towards ``i * spacing`` (so a re-ordered fleet moves to its new spacing without a jump), never to
+  less than ``spacing`` behind the offset of the robot ahead, and a predecessor guard keeps it at
+  least ``d_min_m`` behind the measured ``s`` of the robot ahead;
 * the reference speed ``u*`` is the filtered rate of the reference itself: the leader's measured speed
   for an unguarded follower (not ``V_cmd``: feeding ``V_cmd`` forward parks followers ``u*/lambda3``
   too close), the predecessor's for a guarded one, ``V_cmd`` for the leader;
 * ``omega* = u* * kappa(s)`` with **signed** curvature (the paper prints an absolute value; a typo);
 * optional external caps (``caps_m``: an obstacle ahead, see :mod:`conga.detour`) bound a robot's
-  reference like the predecessor guard does, the leader's included.
+  reference like the predecessor guard does, the leader's included; a capped follower's offset
+  grows with its held reference, so lifting the cap is not a jump.
 
 Membership changes go through :func:`reorder` (no jump); a path re-based by a spliced detour goes
 through :func:`shifted` (the robots beyond the splice keep their places).
@@ -180,8 +182,13 @@ def propagate(
             for i, rid in enumerate(state.order):
                 targets[i] = offset_targets_m.get(rid, targets[i])
         step = cfg.spacing_rate_mps * dt_s
+        old_offsets = offsets
         offsets = offsets + np.clip(targets - offsets, -step, step)
         offsets[0] = 0.0
+        for i in range(2, n):
+            # Closing up never brings a robot nearer than the spacing to one ahead that is still
+            # closing itself (more slowly: in a bend); the two close up one after the other.
+            offsets[i] = max(offsets[i], min(old_offsets[i], offsets[i - 1] + cfg.spacing_m))
         for i in range(1, n):
             s_i = meas[0] - offsets[i]
             cap = meas[i - 1] - cfg.guard_m - cfg.guard_margin_m
@@ -192,6 +199,10 @@ def propagate(
             if extra is not None and extra < s_new[i]:
                 s_new[i] = float(extra)
                 guarded[i] = True
+                if i > 0:
+                    # The offset stays where the capped reference is: when the cap goes (a
+                    # detour spliced) the reference slews back instead of jumping to its place.
+                    offsets[i] = max(offsets[i], meas[0] - s_new[i])
     s_new = path.clip_s(s_new)
 
     alpha = 1.0 - np.exp(-dt_s / cfg.speed_tau_s)

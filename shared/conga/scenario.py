@@ -60,6 +60,8 @@ class FleetSpec:
     lead_max_m: float = 0.05
     clearance_m: float = 0.5
     """Distance every detour keeps from a lost robot's last known pose (centre to centre)."""
+    close_rate_mps: float = 0.08
+    """How fast a gap left by a lost robot closes; the line ahead slows for it (0: never)."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -184,7 +186,17 @@ def parse(data: Mapping[str, Any], *, name: str = "scenario") -> Scenario:
 def _fleet(t: Mapping[str, Any]) -> FleetSpec:
     where = "[fleet]"
     _keys(
-        where, t, {"spacing_m", "speed_mps", "propagation", "d_min_m", "lead_max_m", "clearance_m"}
+        where,
+        t,
+        {
+            "spacing_m",
+            "speed_mps",
+            "propagation",
+            "d_min_m",
+            "lead_max_m",
+            "clearance_m",
+            "close_rate_mps",
+        },
     )
     spacing = _num(where, t, "spacing_m", required=True, gt=0)
     d_min = _num(where, t, "d_min_m", default=None, gt=0)
@@ -197,6 +209,7 @@ def _fleet(t: Mapping[str, Any]) -> FleetSpec:
         d_min_m=d_min,
         lead_max_m=_num(where, t, "lead_max_m", default=0.05, gt=0),
         clearance_m=_num(where, t, "clearance_m", default=0.5, gt=0),
+        close_rate_mps=_num(where, t, "close_rate_mps", default=0.08, ge=0),
     )
 
 

@@ -72,6 +72,10 @@ def test_follower_dropout_gap_closes_without_contact(tmp_path: Path) -> None:
     assert fault["detected_s"] is not None and fault["detected_s"] <= 0.1
     assert m["final_order"] == ["tb0", "tb2", "tb3"]
     assert fault["recovered_s"] is not None
+    # the gap (2 m plus the detour) closed to within 5 cm of the spacing and stayed closed: at
+    # 0.08 m/s with the line slowed for it, ~25 s (at 0.03 m/s of spare speed it would take 60 s)
+    assert fault["gap_closed_s"] is not None and fault["gap_closed_s"] <= 28.0
+    assert m["spacing"]["gap_err_min_m"] >= -0.05  # closing up, nobody closed in on the one ahead
     assert m["min_distance_to_lost_m"] >= 0.3
     assert m["min_separation_m"] >= 0.5
     live_robots_track(m)

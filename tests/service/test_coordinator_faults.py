@@ -307,6 +307,43 @@ def test_follower_killed_gap_closes_and_nobody_comes_within_clearance() -> None:
         assert math.hypot(*(fleet.xy(ref.robot_id) - (ref.x_m, ref.y_m))) < 0.02
 
 
+def test_at_cruise_speed_the_line_waits_for_a_gap_to_close() -> None:
+    # 0.18 m/s leaves a TurtleBot3 0.04 m/s to catch up with: the line slows so the gap closes at
+    # the closing rate, then speeds up again, with the speed changing at line_accel at most.
+    core = CoordinatorCore.from_scenario(scenario(speed_mps=0.18))
+    cfg = core.cfg
+    assert cfg.close_rate_mps == 0.08 and cfg.propagation.spacing_rate_mps == 0.08
+    fleet = Fleet.start(core)
+    fleet.run(3.0)
+    kill_tick = fleet.k
+    fleet.kill("tb1")
+    outs = fleet.run(30.0)
+    v_line = np.array([o.v_line_mps for o in outs])
+    waiting = 0.22 - cfg.close_rate_mps - cfg.close_reserve_mps
+    assert v_line.min() == pytest.approx(waiting, abs=1e-9)
+    assert np.max(np.abs(np.diff(v_line))) <= cfg.line_accel_mps2 * DT_S + 1e-12
+    assert v_line[-1] == 0.18 and all(o.v_cmd_mps == 0.18 for o in outs)
+    gaps = np.array([[o.gaps_m["tb2"], o.gaps_m["tb3"]] for o in outs])
+    closed = np.all(np.abs(gaps - 1.0) <= 0.05, axis=1)
+    first = int(np.argmax(closed))
+    assert closed[first:].all()
+    assert first * DT_S < 25.0  # 2.5 m of arc (the detour's included) in under 25 s
+    # the line speeds up only once the gap is (nearly) closed
+    assert v_line[: max(0, first - round(3.0 / DT_S))].max() < 0.18
+    for rid in ("tb0", "tb2", "tb3"):
+        assert min_distance(fleet, rid, "tb1", kill_tick) >= cfg.clearance_m
+
+
+def test_close_rate_zero_never_slows_the_line_and_the_gap_barely_closes() -> None:
+    core = CoordinatorCore.from_scenario(scenario(speed_mps=0.18, close_rate_mps=0.0))
+    fleet = Fleet.start(core)
+    fleet.run(3.0)
+    fleet.kill("tb1")
+    outs = fleet.run(30.0)
+    assert all(o.v_line_mps == 0.18 for o in outs)
+    assert outs[-1].gaps_m["tb2"] > 1.5  # ~0.03 m/s of spare speed: 30 s closes under 1 m
+
+
 def test_two_followers_lost_together_get_one_detour_round_both() -> None:
     core = CoordinatorCore.from_scenario(scenario(speed_mps=0.12))
     fleet = Fleet.start(core)

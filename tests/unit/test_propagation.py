@@ -108,6 +108,39 @@ def test_reorder_after_leader_loss_has_no_jump_and_slews_to_spacing() -> None:
     assert after[0].robot_id == "b" and after[0].index == 0
 
 
+def test_a_follower_does_not_close_up_on_one_ahead_that_is_not_closing() -> None:
+    # b left a 1 m gap behind the leader (a robot was lost) but may not close it yet (say it is in
+    # a bend: its own offset target holds); c, 1 m behind b, must not close onto b meanwhile.
+    meas = {"a": 5.0, "b": 3.0, "c": 2.0}
+    state = reorder(initial_state(("x",), 9.0, CFG), ("a", "b", "c"), meas)  # from where they are
+    assert state.offset_m == (0.0, 2.0, 3.0)
+    for _ in range(100):
+        state, _ = propagate(
+            state, ARC, meas, v_cmd_mps=0.0, dt_s=DT, cfg=CFG, offset_targets_m={"b": 2.0}
+        )
+    assert state.offset_m == (0.0, 2.0, 3.0)
+    for _ in range(100):  # b closes now: c follows it, a spacing behind
+        state, _ = propagate(state, ARC, meas, v_cmd_mps=0.0, dt_s=DT, cfg=CFG)
+    b, c = state.offset_m[1:]
+    assert b == pytest.approx(2.0 - 100 * CFG.spacing_rate_mps * DT)
+    assert c == pytest.approx(b + 1.0)
+
+
+def test_a_capped_follower_keeps_its_offset_so_lifting_the_cap_is_no_jump() -> None:
+    state = initial_state(IDS, 5.0, CFG)
+    s_lead = 5.0
+    for _ in range(200):  # 2 s: b is held at s=3.6 (an obstacle ahead) while the line moves on
+        s_lead += 0.18 * DT
+        meas = dict(zip(IDS, [s_lead, 3.6, 3.0, 2.0], strict=True))
+        state, refs = propagate(
+            state, ARC, meas, v_cmd_mps=0.18, dt_s=DT, cfg=CFG, caps_m={"b": 3.6}
+        )
+        assert refs[1].s_m == pytest.approx(3.6) and refs[1].guarded
+    assert state.offset_m[1] == pytest.approx(s_lead - 3.6)  # the offset grew with the hold
+    state, refs = propagate(state, ARC, meas, v_cmd_mps=0.18, dt_s=DT, cfg=CFG)
+    assert refs[1].s_m - 3.6 <= CFG.spacing_rate_mps * DT + 1e-9  # it slews on, no jump
+
+
 @given(
     s=st.lists(st.floats(0.0, 10.0), min_size=4, max_size=4),
     v=st.floats(0.0, 0.5),

@@ -32,6 +32,7 @@ def test_defaults_and_gains_per_kind() -> None:
     assert s.robots[0].gains == GAINS["turtlebot3"] and s.robots[0].law == "paper"
     assert s.mocap.profile == "optical" and s.mocap.rate_hz == 120.0
     assert s.run.clock == "lockstep"
+    assert s.fleet.close_rate_mps == 0.08 and s.fleet.clearance_m == 0.5
     mixed = parse(minimal(robots=[{"id": "a"}, {"id": "b", "kind": "laikago"}]))
     assert all(r.gains == GAINS["mixed"] for r in mixed.robots)
     own = parse(minimal(robots=[{"id": "a", "gains": [1.0, 2.0, 3.0]}]))
@@ -60,6 +61,10 @@ def test_teleop_script_parsed_and_sorted() -> None:
         (minimal(fleet={"speed_mps": 0.1}), r"\[fleet\] spacing_m: required"),
         (minimal(fleet={"spacing_m": -1, "speed_mps": 0.1}), r"spacing_m: must be > 0"),
         (minimal(fleet={"spacing_m": 1, "speed_mps": 0.1, "propagation": "x"}), "propagation"),
+        (
+            minimal(fleet={"spacing_m": 1, "speed_mps": 0.1, "close_rate_mps": -0.1}),
+            "close_rate_mps: must be >= 0",
+        ),
         (minimal(robots=[]), "at least one robot"),
         (minimal(robots=[{"id": "a"}, {"id": "a"}]), "duplicate robot ids"),
         (minimal(robots=[{"id": "a b"}]), r"#0 id"),
