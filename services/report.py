@@ -209,7 +209,9 @@ def compute_metrics(
         "min_separation_m": live_min,
         "min_distance_to_lost_m": lost_min,
         "steering_events": steering,
-        "faults": fault_metrics(rec, faults or [], series, kinds, spacing_m=scenario.fleet.spacing_m),
+        "faults": fault_metrics(
+            rec, faults or [], series, kinds, spacing_m=scenario.fleet.spacing_m
+        ),
         "latency_ms": {
             "pose_to_cmd_p50": percentile(latency, 50),
             "pose_to_cmd_p99": percentile(latency, 99),
@@ -367,9 +369,7 @@ def fault_metrics(
             detected = _all_stopped_after(rec, kinds, t0)
         recovered = settle_time(stamps, ok, t0, hold_s=SETTLE_HOLD_S, t_next_event_s=t_next)
         closed = settle_time(gap_stamps, gap_ok, t0, hold_s=SETTLE_HOLD_S, t_next_event_s=t_next)
-        out.append(
-            {**f, "detected_s": detected, "recovered_s": recovered, "gap_closed_s": closed}
-        )
+        out.append({**f, "detected_s": detected, "recovered_s": recovered, "gap_closed_s": closed})
     return out
 
 

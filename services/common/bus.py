@@ -20,6 +20,7 @@ from typing import Any, TypeVar
 
 import zenoh
 
+from conga import keys
 from conga.messages import DecodeError, Message
 
 log = logging.getLogger(__name__)
@@ -196,8 +197,13 @@ def decoding_callback(
     problems: RateLimitedLog,
     *,
     max_bytes: int | None = None,
+    robot_key: bool = False,
 ) -> Callable[[zenoh.Sample], None]:
-    """A zenoh callback that decodes ``msg_cls`` and hands it on; garbage is counted and dropped."""
+    """A zenoh callback that decodes ``msg_cls`` and hands it on; garbage is counted and dropped.
+
+    ``robot_key``: the message's ``robot_id`` must be the robot of the per-robot key it came on
+    (a pose for tb1 published on tb2's key is dropped and counted as ``key_mismatch``).
+    """
     limit = {} if max_bytes is None else {"max_bytes": max_bytes}
 
     def callback(sample: zenoh.Sample) -> None:
@@ -206,6 +212,20 @@ def decoding_callback(
         except DecodeError as exc:
             problems.warning("decode", "dropped a bad message on %s: %s", sample.key_expr, exc)
             return
+        if robot_key:
+            key = str(sample.key_expr)
+            try:
+                robot = keys.robot_from_key(key)
+            except ValueError:
+                robot = None
+            if robot is None or robot != getattr(msg, "robot_id", None):
+                problems.warning(
+                    "key_mismatch",
+                    "dropped a message for robot %r on %s",
+                    getattr(msg, "robot_id", None),
+                    key,
+                )
+                return
         deliver(msg)
 
     return callback

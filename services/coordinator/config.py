@@ -124,7 +124,9 @@ class CoordinatorConfig:
         fleet = scenario.fleet
         top = min(_SPEED_MAX_MPS.get(r.kind, math.inf) for r in scenario.robots)
         lo, hi = _SPACING_RATE_MPS
-        rate = max(fleet.close_rate_mps, min(hi, max(lo, _HEADROOM_SHARE * (top - fleet.speed_mps))))
+        rate = max(
+            fleet.close_rate_mps, min(hi, max(lo, _HEADROOM_SHARE * (top - fleet.speed_mps)))
+        )
         return cls(
             robot_ids=scenario.robot_ids,
             propagation=PropagationConfig(

@@ -132,6 +132,7 @@ class CoordinatorCore:
         self._stopped = False
         self._estop = False
         self._queue: deque[TeleopCommand] = deque()
+        self._teleop_seq: dict[str, int] = {}  # per source: the last seq taken (replays drop)
         self._last_tick: int | None = None
         self._first_stamp_ns: int | None = None
         self._now_ns = 0
@@ -445,9 +446,23 @@ class CoordinatorCore:
         self._poses[pose.robot_id] = pose
         return True
 
-    def on_teleop(self, cmd: TeleopCommand) -> None:
-        """Queue a command; it is applied at the first tick whose stamp is >= its ``stamp_ns``."""
+    def on_teleop(self, cmd: TeleopCommand) -> bool:
+        """Queue a command; it is applied at the first tick whose stamp is >= its ``stamp_ns``.
+
+        False (and counted) for a replay: a ``seq`` not above the last one taken from its source.
+        An emergency stop is always taken (a replayed one stops the fleet: the safe side), so a
+        forged message with a huge ``seq`` can block a source's other commands but never it.
+        """
+        last = self._teleop_seq.get(cmd.source)
+        if cmd.kind is TeleopKind.ESTOP:
+            self._queue.append(cmd)
+            return True
+        if last is not None and cmd.seq <= last:
+            self._drop("old_teleop")
+            return False
+        self._teleop_seq[cmd.source] = cmd.seq
         self._queue.append(cmd)
+        return True
 
     def on_tick(self, tick: Tick) -> TickOutput | None:
         """Compute this tick's references; None (and counted) for a tick not newer than the last."""
@@ -791,7 +806,9 @@ class CoordinatorCore:
         ahead = np.linspace(0.0, _CLOSE_LOOKAHEAD_M, 11)
         s = np.array(self._prop.s_ref_m)[:, None] + ahead[None, :]
         kappa = np.max(np.abs(self._path.curvature(s)), axis=1)
-        return [self.cfg.speed_limit_mps(rid, float(k)) for rid, k in zip(order, kappa, strict=True)]
+        return [
+            self.cfg.speed_limit_mps(rid, float(k)) for rid, k in zip(order, kappa, strict=True)
+        ]
 
     def _hold(self) -> list[RobotReference]:
         """Estop: every reference at the robot's measured s, at rest.

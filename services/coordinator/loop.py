@@ -106,7 +106,8 @@ class CoordinatorLoop:
         inbox, problems = self._push_inbox, self._problems
         self._declared += [
             s.declare_subscriber(
-                keys.all_poses(f), in_link_order(decoding_callback(Pose, inbox, problems))
+                keys.all_poses(f),
+                in_link_order(decoding_callback(Pose, inbox, problems, robot_key=True)),
             ),
             s.declare_subscriber(
                 keys.tick(f), in_link_order(decoding_callback(Tick, inbox, problems))
@@ -156,8 +157,17 @@ class CoordinatorLoop:
     def step(self, timeout_s: float) -> bool:
         self._version = self._mailbox.wait(self._version, timeout_s)
         for cmd in self._mailbox.drain(_TELEOP):
-            log.info("teleop %s %s queued for t=%.3f s", cmd.kind, cmd.value, cmd.stamp_ns * 1e-9)
-            self.core.on_teleop(cmd)
+            if self.core.on_teleop(cmd):
+                log.info(
+                    "teleop %s %s queued for t=%.3f s", cmd.kind, cmd.value, cmd.stamp_ns * 1e-9
+                )
+            else:
+                self._problems.warning(
+                    "old_teleop",
+                    "dropped a replayed teleop command (%s seq %d)",
+                    cmd.source,
+                    cmd.seq,
+                )
         for msg in self._mailbox.drain(_INBOX):
             if isinstance(msg, _Alive):
                 if not self.core.on_alive(msg.robot_id, msg.alive):

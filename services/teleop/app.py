@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import secrets
 import sys
 from collections import deque
 from collections.abc import Sequence
@@ -69,7 +70,10 @@ class TeleopLoop:
         self._version = 0
         self._declared: list[Any] = []
         self._pub: Any = None
+        # The coordinator drops a command whose seq is not above the last one it took from the
+        # same source (a replay); each process is a source of its own, so a restart counts anew.
         self._seq = 0
+        self._source_id = f"{source.name}-{secrets.token_hex(4)}"
         self._pending: deque[Planned] = deque()
         self._holding = False
         self._closed = False
@@ -115,7 +119,7 @@ class TeleopLoop:
             stamp_ns=planned.stamp_ns,
             kind=planned.kind,
             value=planned.value,
-            source=self._source.name,
+            source=self._source_id,
         )
         self._seq += 1
         self._pub.put(msg.encode())

@@ -3,6 +3,7 @@ small round trip over real Zenoh sessions on loopback."""
 
 from __future__ import annotations
 
+import itertools
 import math
 import queue
 import time
@@ -58,7 +59,13 @@ def tick(k: int, dt_ns: int = DT_NS) -> Tick:
     return Tick(seq=k, stamp_ns=k * dt_ns, tick=k, dt_ns=dt_ns)
 
 
-def teleop(kind: TeleopKind, value: float = 0.0, *, due_ns: int, seq: int = 0) -> TeleopCommand:
+_TELEOP_SEQ = itertools.count(1)
+
+
+def teleop(
+    kind: TeleopKind, value: float = 0.0, *, due_ns: int, seq: int | None = None
+) -> TeleopCommand:
+    seq = next(_TELEOP_SEQ) if seq is None else seq
     return TeleopCommand(seq=seq, stamp_ns=due_ns, kind=kind, value=value, source="test")
 
 
@@ -353,6 +360,32 @@ def test_unknown_robot_old_pose_and_old_tick_are_dropped_and_counted() -> None:
     assert core.dropped == {"unknown_robot": 1, "old_pose": 1, "old_tick": 2}
 
 
+def test_replayed_teleop_commands_are_dropped_per_source() -> None:
+    core, clean = new_core(), new_core()
+    speed = teleop(TeleopKind.SPEED, 0.05, due_ns=2 * DT_NS, seq=100)
+    stop = teleop(TeleopKind.STOP, due_ns=3 * DT_NS, seq=101)
+    resume = teleop(TeleopKind.RESUME, due_ns=6 * DT_NS, seq=102)
+    for c in (core, clean):
+        assert c.on_teleop(speed) and c.on_teleop(stop) and c.on_teleop(resume)
+    # a replay of the stop (same seq) and an old one (lower seq) from the same source drop;
+    # another source's numbering is its own
+    assert not core.on_teleop(stop)
+    assert not core.on_teleop(teleop(TeleopKind.STOP, due_ns=8 * DT_NS, seq=50))
+    other = TeleopCommand(
+        seq=1, stamp_ns=9 * DT_NS, kind=TeleopKind.SPEED, value=0.05, source="keyboard"
+    )
+    assert core.on_teleop(other) and clean.on_teleop(other)
+    for k in range(12):
+        out, ref = core.on_tick(tick(k)), clean.on_tick(tick(k))
+        assert out is not None and ref is not None
+        assert out.references == ref.references and out.v_cmd_mps == ref.v_cmd_mps
+    assert core.v_cmd_mps == 0.05  # the replayed stop at 8 ticks did not stop the line
+    assert core.dropped == {"old_teleop": 2}
+    # an emergency stop is taken whatever its seq (the safe side of a replay)
+    assert core.on_teleop(teleop(TeleopKind.ESTOP, due_ns=12 * DT_NS, seq=1))
+    assert core.on_tick(tick(12)) is not None and core.estopped
+
+
 def test_time_propagation_mode_is_passed_through() -> None:
     core = new_core(propagation="time")
     for rid in IDS:  # nobody moves: time-parameterised references advance anyway
@@ -408,6 +441,8 @@ def test_tick_and_poses_in_reference_out_over_zenoh(tmp_path: FsPath, rerun_off:
             _wait(lambda: bool(alive), 10.0, "the coordinator's liveliness token")
             pose_pubs["tb0"].put(b"\x93not a message")
             test.put(keys.pose(FLEET, "zz"), pose_at(core, "zz", 3.0, 0).encode())
+            # tb1's pose on tb0's key (a mis-wired publisher, a forgery): dropped, not taken as tb1's
+            pose_pubs["tb0"].put(pose_at(core, "tb1", 9.0, 0).encode())
             got: dict[str, Reference] = {}
             for k in range(20):  # retried with fresh ticks until the reference route is up
                 sent = {rid: time.time_ns() + i for i, rid in enumerate(IDS)}
@@ -433,6 +468,7 @@ def test_tick_and_poses_in_reference_out_over_zenoh(tmp_path: FsPath, rerun_off:
                 assert got[rid].index == i
             counts = loop.problem_counts()
             assert counts["decode"] == 1 and counts["unknown_robot"] == 1
+            assert counts["key_mismatch"] == 1
             # A burst of ticks, each after its poses: every reference carries the stamp of its
             # own tick's pose, so the coordinator saw each tick's poses before the tick itself.
             burst = range(k + 1, k + 11)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import pty
+import re
 import signal
 import subprocess
 import sys
@@ -271,13 +272,15 @@ def test_script_loop_follows_ticks_and_stops_on_close(tmp_path: Path) -> None:
         wait_for(lambda: len(got) == 4)
         telemetry.close()
         sub.undeclare()
+    source = got[0].source
     assert [(c.kind, c.value, c.stamp_ns, c.source) for c in got] == [
-        (TeleopKind.SPEED, 0.1, round(0.2 * S), "script"),
-        (TeleopKind.TURN, 0.3, S, "script"),
-        (TeleopKind.STOP, 0.0, round(1.5 * S), "script"),
-        (TeleopKind.STOP, 0.0, 143 * DT_NS, "script"),  # close(): stop now
+        (TeleopKind.SPEED, 0.1, round(0.2 * S), source),
+        (TeleopKind.TURN, 0.3, S, source),
+        (TeleopKind.STOP, 0.0, round(1.5 * S), source),
+        (TeleopKind.STOP, 0.0, 143 * DT_NS, source),  # close(): stop now
     ]
     assert [c.seq for c in got] == [0, 1, 2, 3]
+    assert re.fullmatch(r"script-[0-9a-f]{8}", source)  # a source per process: restarts count anew
     events = [text for _, entity, text in read_recording(tmp_path / "t.rrd").text_events()]
     assert sum(text.startswith("sent ") for text in events) == 4
 
@@ -338,7 +341,8 @@ def test_keyboard_process_restores_the_terminal_on_sigterm(tmp_path: Path) -> No
                 assert time.monotonic() < deadline, (tmp_path / "teleop.err").read_text()
                 os.write(master, b"a")
                 time.sleep(0.2)
-            assert (got[0].kind, got[0].value, got[0].source) == (TeleopKind.TURN, 0.25, "keyboard")
+            assert (got[0].kind, got[0].value) == (TeleopKind.TURN, 0.25)
+            assert re.fullmatch(r"keyboard-[0-9a-f]{8}", got[0].source)
             os.write(master, b"e")
             wait_for(lambda: got[-1].kind is TeleopKind.ESTOP)
             proc.send_signal(signal.SIGTERM)

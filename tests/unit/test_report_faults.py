@@ -38,9 +38,7 @@ def fault(t_s: float) -> dict[str, object]:
 def test_gap_closed_is_when_every_logged_gap_is_within_tolerance_for_a_second() -> None:
     # b is lost at 1 s; c's gap (2 m then) closes linearly to 1 m by 3 s; d keeps 1 m throughout.
     c = [1.0] * 10 + list(np.linspace(2.0, 1.0, 21)) + [1.0] * 20
-    rec = recording(
-        {"spacing/c": gap_series(0.0, c), "spacing/d": gap_series(0.0, [1.0] * len(c))}
-    )
+    rec = recording({"spacing/c": gap_series(0.0, c), "spacing/d": gap_series(0.0, [1.0] * len(c))})
     (out,) = report.fault_metrics(rec, [fault(1.0)], {}, {}, spacing_m=1.0)
     # within 5 cm from sample 10 + 19 (1.05 m) on: 2.9 s, i.e. 1.9 s after the fault
     assert out["gap_closed_s"] == pytest.approx(1.9, abs=1e-9)
