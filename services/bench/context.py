@@ -27,9 +27,10 @@ def options(clock: str, duration_s: float, **kw: Any) -> FleetOptions:
 
 
 def lockstep(duration_s: float, *, agent_args: Sequence[str] = (), **kw: Any) -> FleetOptions:
-    """Lockstep options; agents get a 1 s liveliness lease (the launcher gives them 250 ms) so an
+    """Lockstep options; agents get a 1 s liveliness lease (the launcher gives them 500 ms) so an
     agent starved on a loaded machine is not declared lost in the middle of a measurement of
-    something else (realtime runs keep the 250 ms and count such false losses)."""
+    something else (realtime runs keep the 500 ms and count such false losses; :mod:`.lease`
+    measures them under load)."""
     args = (LOCKSTEP_AGENT_LEASE, *agent_args)
     return options("lockstep", duration_s, agent_args=args, **kw)
 

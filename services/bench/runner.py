@@ -24,7 +24,7 @@ from pathlib import Path
 from types import FrameType
 from typing import Any
 
-from services.bench import claim, distribution, latency, laws, lockstep, rate, scale
+from services.bench import claim, distribution, latency, laws, lease, lockstep, rate, scale
 from services.bench.context import Context
 from services.bench.table import BenchError, Table, format_table, load_text
 
@@ -37,8 +37,9 @@ BENCHMARKS: dict[str, Benchmark] = {
     distribution.NAME: distribution.run,
     claim.NAME: claim.run,
     laws.NAME: laws.run,
+    lease.NAME: lease.run,
 }
-FLEET_ONLY = frozenset({rate.NAME, scale.NAME, lockstep.NAME})
+FLEET_ONLY = frozenset({rate.NAME, scale.NAME, lockstep.NAME, lease.NAME})
 """Benchmarks that are nothing but fleet runs: skipped by --quick."""
 DEFAULT_OUT = Path("bench") / "results.json"
 

@@ -113,7 +113,7 @@ def realtime_sweep(ctx: Context) -> tuple[Table, int]:
         f"{machine.cpu_pct if machine else math.nan:.0f} % of 200 % (every process on it, other "
         f"engineers' included); {worst.load_before} at start",
         "false losses: robots the coordinator declared lost in a run without faults (an agent "
-        "starved past its 250 ms liveliness lease)",
+        "starved past its 500 ms liveliness lease)",
     ]
     table = Table(
         name=NAME,

@@ -15,6 +15,8 @@ import dataclasses
 import math
 from dataclasses import dataclass
 
+from conga.messages import Odometry
+
 TB3_TICKS_PER_REV = 4096  # XL430 Dynamixel position resolution
 
 
@@ -41,6 +43,20 @@ class OdometryState:
     omega_radps: float
     stamp_s: float
     distance_m: float  # path length travelled by the axle midpoint since the last reset
+
+    def message(self, robot_id: str, *, seq: int, stamp_ns: int, tick: int) -> Odometry:
+        """This reading as the Odometry message mocap_sim publishes for ``robot_id``."""
+        return Odometry(
+            seq=seq,
+            stamp_ns=stamp_ns,
+            robot_id=robot_id,
+            x_m=self.x_m,
+            y_m=self.y_m,
+            theta_rad=self.theta_rad,
+            v_mps=self.v_mps,
+            omega_radps=self.omega_radps,
+            tick=tick,
+        )
 
 
 _ZERO = Twist(u_mps=0.0, omega_radps=0.0)

@@ -20,7 +20,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from conga.messages import Odometry, Pose, Reference, TeleopCommand, TeleopKind, Tick
+from conga.messages import Pose, Reference, TeleopCommand, TeleopKind, Tick
 from conga.scenario import Scenario, load
 from conga.telemetry import Telemetry, read_recording
 from services.coordinator.core import CoordinatorCore
@@ -108,17 +108,7 @@ def run(
                 _log_coordinator(tel, out)
             for rid, (body, firmware) in sims.items():
                 odom = firmware.update_odometry(*body.wheel_angles(), now_s)
-                msg = Odometry(
-                    seq=k,
-                    stamp_ns=stamp_ns,
-                    robot_id=rid,
-                    x_m=odom.x_m,
-                    y_m=odom.y_m,
-                    theta_rad=odom.theta_rad,
-                    v_mps=odom.v_mps,
-                    omega_radps=odom.omega_radps,
-                    tick=k,
-                )
+                msg = odom.message(rid, seq=k, stamp_ns=stamp_ns, tick=k)
                 cmd, _, law_out = agents[rid].on_tick(
                     stamp_ns=stamp_ns, pose=latest.get(rid), reference=refs.get(rid), odometry=msg
                 )

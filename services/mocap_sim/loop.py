@@ -33,7 +33,7 @@ import numpy as np
 import zenoh
 
 from conga import keys
-from conga.messages import DecodeError, FaultEvent, Odometry, Pose, Tick, VelocityCommand
+from conga.messages import DecodeError, FaultEvent, Pose, Tick, VelocityCommand
 from conga.scenario import CLOCKS, Scenario
 from conga.telemetry import Telemetry
 from services.common.bus import Mailbox, RateLimitedLog, decoding_callback
@@ -531,17 +531,7 @@ class MocapSimLoop:
         for rid, sim in self._sims.items():
             odom = sim.firmware.update_odometry(*sim.body.wheel_angles(), now_s)
             key = keys.odom(fleet, rid)
-            msg = Odometry(
-                seq=self._next_seq(key),
-                stamp_ns=stamp_ns,
-                robot_id=rid,
-                x_m=odom.x_m,
-                y_m=odom.y_m,
-                theta_rad=odom.theta_rad,
-                v_mps=odom.v_mps,
-                omega_radps=odom.omega_radps,
-                tick=k,
-            )
+            msg = odom.message(rid, seq=self._next_seq(key), stamp_ns=stamp_ns, tick=k)
             self._put(key, msg.encode())
             x, y, theta = truths[rid]
             key = keys.truth(fleet, rid)

@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 
 from conga.scenario import parse
-from services.bench import fleet
+from services.bench import fleet, lease
 from services.bench.procstat import ProcSample, window_usage
 from services.bench.profile import summarize
 from services.bench.table import Table, format_table
@@ -149,3 +149,14 @@ def test_a_stall_fault_reaches_mocap_sim_as_a_timed_stall() -> None:
     assert (fault.robot_id, fault.until_s) == ("tb1", pytest.approx(5.5))
     with pytest.raises(fault_events.FaultEventError):
         fault_events.parse(event, {"tb0"})
+
+
+def test_hogs_burn_cpu_while_held_and_are_reaped_after() -> None:
+    with lease.hogs(2) as pids:
+        assert len(pids) == 2
+        for pid in pids:
+            stat = Path(f"/proc/{pid}/stat").read_text()
+            assert stat.rsplit(")", 1)[1].split()[0] in ("R", "S")  # alive
+    for pid in pids:
+        with pytest.raises(ProcessLookupError):
+            os.kill(pid, 0)  # killed and reaped: the pid is gone
