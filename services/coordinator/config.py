@@ -14,6 +14,7 @@ from dataclasses import dataclass, field, fields
 from typing import cast
 
 from conga.control import LAIKAGO_LIMITS, TURTLEBOT3_LIMITS, Limits
+from conga.pose_filter import FilterConfig
 from conga.propagation import Mode, PropagationConfig
 from conga.replan import Method
 from conga.scenario import Scenario
@@ -86,6 +87,15 @@ class CoordinatorConfig:
     """How fast the line's speed changes when it slows for a gap and speeds up again."""
     limits: Mapping[str, Limits] = field(default_factory=dict)
     """Each robot's speed limits (by kind), for how fast it can close a gap in a bend."""
+    pose_filter: FilterConfig = field(default_factory=FilterConfig)
+    """How the coordinator filters each robot's measured pose with its odometry before it
+    projects it onto the path (the agents' filter for the scenario's localisation noise). The
+    optical default trusts every measurement: the coordinator projects the poses as they come."""
+
+    @property
+    def filters_poses(self) -> bool:
+        f = self.pose_filter
+        return f.position_tau_s > 0.0 or f.heading_tau_s > 0.0
 
     def speed_limit_mps(self, robot_id: str, kappa_per_m: float) -> float:
         """The fastest a robot can drive on a path of curvature ``kappa`` (inf: unknown kind)."""
@@ -105,7 +115,15 @@ class CoordinatorConfig:
             raise CoordinatorError(f"robot_ids: duplicates in {list(self.robot_ids)}")
         if not (math.isfinite(self.speed_mps) and self.speed_mps >= 0.0):
             raise CoordinatorError(f"speed_mps: must be finite and >= 0, got {self.speed_mps}")
-        skip = {"robot_ids", "propagation", "speed_mps", "replan", "limits", "close_rate_mps"}
+        skip = {
+            "robot_ids",
+            "propagation",
+            "speed_mps",
+            "replan",
+            "limits",
+            "close_rate_mps",
+            "pose_filter",
+        }
         if not (math.isfinite(self.close_rate_mps) and self.close_rate_mps >= 0.0):
             raise CoordinatorError(
                 f"close_rate_mps: must be finite and >= 0, got {self.close_rate_mps}"
@@ -145,4 +163,5 @@ class CoordinatorConfig:
             close_rate_mps=fleet.close_rate_mps,
             widen_tol_m=_WIDEN_TOL_M + _WIDEN_NOISE_SHARE * scenario.mocap.noise_std_m,
             limits={r.robot_id: _LIMITS[r.kind] for r in scenario.robots if r.kind in _LIMITS},
+            pose_filter=FilterConfig.for_noise(scenario.mocap.noise_std_m),
         )

@@ -33,6 +33,7 @@ from typing import Any
 import numpy as np
 
 from conga.messages import (
+    Odometry,
     PathMessage,
     Pose,
     Reference,
@@ -44,6 +45,7 @@ from conga.messages import (
     Tick,
 )
 from conga.path import Path, PathError
+from conga.pose_filter import PoseTracker
 from conga.propagation import (
     PropagationState,
     RobotReference,
@@ -77,6 +79,7 @@ _CLOSE_LOOKAHEAD_M = 0.5  # offsets stop slewing when the path this far ahead be
 _CLOSE_MARGIN_MPS = 0.005
 _CLOSE_TOL_M = 0.02  # a follower this much further back than its place makes the line wait
 _RESTORED = "restored"
+_ANY_MPS, _ANY_RADPS = 10.0, 20.0  # odometry plausibility for a robot of unknown limits
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -124,6 +127,8 @@ class CoordinatorCore:
         self._prop = _EMPTY
         self._s_meas: dict[str, float] = dict(zip(start.order, start.s_ref_m, strict=True))
         self._poses: dict[str, Pose] = {}
+        self._trackers: dict[str, PoseTracker] = {}  # with cfg.filters_poses (UWB-grade noise)
+        self._unfiltered: dict[str, Pose] = {}
         self._history: dict[str, deque[Pose]] = {}
         self._order: tuple[str, ...] = ()
         self._states: dict[str, RobotState] = {}
@@ -444,7 +449,52 @@ class CoordinatorCore:
             hist.pop()
         hist.append(pose)
         self._poses[pose.robot_id] = pose
+        if self.cfg.filters_poses:
+            self._unfiltered[pose.robot_id] = pose  # corrects at the tick, after its odometry
         return True
+
+    def on_odometry(self, odom: Odometry) -> bool:
+        """Predict a robot's filtered pose with its odometry (only where poses are filtered);
+        False (and counted) for an unknown robot."""
+        if odom.robot_id not in self._known:
+            self._drop("unknown_robot")
+            return False
+        tracker = self._tracker(odom.robot_id)
+        if tracker is not None:
+            tracker.on_odometry(odom.tick, odom.stamp_ns, (odom.x_m, odom.y_m, odom.theta_rad))
+        return True
+
+    def _tracker(self, robot_id: str) -> PoseTracker | None:
+        if not self.cfg.filters_poses:
+            return None
+        tracker = self._trackers.get(robot_id)
+        if tracker is None:
+            lim = self.cfg.limits.get(robot_id)
+            u_max, w_max = (lim.u_max_mps, lim.omega_max_radps) if lim else (_ANY_MPS, _ANY_RADPS)
+            tracker = self._trackers[robot_id] = PoseTracker(
+                self.cfg.pose_filter, u_max_mps=u_max, omega_max_radps=w_max
+            )
+        return tracker
+
+    def _filter_poses(self) -> None:
+        """Correct each tracker with the newest pose since the last tick. Poses come before the
+        same tick's odometry on the wire; applying them at the tick puts the odometry first, so a
+        measurement is not moved on by the motion it already shows."""
+        for rid, pose in self._unfiltered.items():
+            tracker = self._tracker(rid)
+            if tracker is not None:
+                xyt = (pose.x_m, pose.y_m, pose.theta_rad)
+                tracker.on_measurement(pose.tick, pose.stamp_ns, xyt)
+        self._unfiltered.clear()
+
+    def _xy(self, robot_id: str) -> tuple[float, float]:
+        """Where a robot is for projecting: its filtered pose, or the measured one."""
+        tracker = self._trackers.get(robot_id)
+        est = None if tracker is None else tracker.estimate
+        if est is not None:
+            return est.x_m, est.y_m
+        pose = self._poses[robot_id]
+        return pose.x_m, pose.y_m
 
     def on_teleop(self, cmd: TeleopCommand) -> bool:
         """Queue a command; it is applied at the first tick whose stamp is >= its ``stamp_ns``.
@@ -477,6 +527,7 @@ class CoordinatorCore:
             self._first_stamp_ns = tick.stamp_ns
         path_before = self._path
         self._apply_due_teleop(tick.stamp_ns)
+        self._filter_poses()
         self._project()
         self._take_over()
         self._membership()
@@ -669,7 +720,7 @@ class CoordinatorCore:
         for group, window in ((guessed, self.cfg.window_m), (fresh, None)):
             if not group:
                 continue
-            points = np.array([(self._poses[rid].x_m, self._poses[rid].y_m) for rid in group])
+            points = np.array([self._xy(rid) for rid in group])
             guess = None if window is None else np.array([self._s_meas[rid] for rid in group])
             s = self._path.project_many(points, s_guess_m=guess, window_m=window)
             self._s_meas.update(zip(group, (float(v) for v in s), strict=True))

@@ -23,7 +23,7 @@ from typing import Any
 import zenoh
 
 from conga import keys
-from conga.messages import Message, PathMessage, Pose, Roster, TeleopCommand, Tick
+from conga.messages import Message, Odometry, PathMessage, Pose, Roster, TeleopCommand, Tick
 from conga.telemetry import Telemetry
 from services.common.bus import Mailbox, RateLimitedLog, decoding_callback, in_link_order
 from services.common.runner import ServiceArgs
@@ -112,6 +112,16 @@ class CoordinatorLoop:
             s.declare_subscriber(
                 keys.tick(f), in_link_order(decoding_callback(Tick, inbox, problems))
             ),
+            *(
+                [
+                    s.declare_subscriber(
+                        keys.all_odom(f),
+                        in_link_order(decoding_callback(Odometry, inbox, problems, robot_key=True)),
+                    )
+                ]
+                if self.core.cfg.filters_poses
+                else []
+            ),
             s.declare_subscriber(
                 keys.teleop(f), decoding_callback(TeleopCommand, self._push_teleop, problems)
             ),
@@ -178,6 +188,9 @@ class CoordinatorLoop:
                     self._problems.warning("old_tick", "ignored tick %d (not newer)", msg.tick)
                 else:
                     self._publish(out)
+            elif isinstance(msg, Odometry):
+                if not self.core.on_odometry(msg):
+                    self._problems.warning("odometry", "dropped odometry of robot %r", msg.robot_id)
             elif not self.core.on_pose(msg):
                 self._problems.warning("pose", "dropped a pose of robot %r", msg.robot_id)
         return True

@@ -28,7 +28,6 @@ from __future__ import annotations
 import logging
 import math
 import time
-from collections import OrderedDict
 from collections.abc import Callable
 from typing import Any
 
@@ -44,7 +43,6 @@ from conga.control import (
     get_law,
     select_frame,
 )
-from conga.geometry import rotate, wrap
 from conga.messages import (
     AgentStatus,
     Message,
@@ -58,7 +56,7 @@ from conga.messages import (
     TeleopKind,
     Tick,
 )
-from conga.pose_filter import PoseEstimate, correct, odometry_increment, predict, seed
+from conga.pose_filter import XYT, PoseEstimate, PoseTracker
 from conga.telemetry import Telemetry
 from services.common.bus import Mailbox, RateLimitedLog, decoding_callback, in_link_order
 from services.robot_agent.config import AgentConfig
@@ -71,17 +69,10 @@ log = logging.getLogger(__name__)
 
 NO_INPUT_AGE_MS = 1e9
 """AgentStatus age reported for an input never received (the field must be finite)."""
-_ODOM_HISTORY = 256  # ticks of odometry kept to move delayed measurements forward
-# An odometry step is used only if the base could have driven it: twice its limits, plus slack.
-_ODOM_SPEED_FACTOR = 2.0
-_ODOM_SLACK_M = 0.005
-_ODOM_SLACK_RAD = 0.05
 SMALL_MESSAGE_BYTES = 4096
 """Largest pose, reference, tick or teleop payload the agent decodes (they are ~200 bytes)."""
 ROSTER_BYTES = 64 * 1024
 _QUERIES = "queries"
-
-XYT = tuple[float, float, float]
 
 
 def _xyt(m: Odometry | Pose) -> XYT:
@@ -94,23 +85,29 @@ class AgentCore:
     def __init__(self, cfg: AgentConfig) -> None:
         self.cfg = cfg
         self._law = get_law(cfg.law)
-        self._estimate: PoseEstimate | None = None
+        self._tracker = PoseTracker(
+            cfg.filter, u_max_mps=cfg.limits.u_max_mps, omega_max_radps=cfg.limits.omega_max_radps
+        )
         self._used_pose: tuple[int, int] | None = None  # (tick, seq) of the last pose corrected
-        self._odom: Odometry | None = None
-        self._odom_history: OrderedDict[int, XYT] = OrderedDict()
         self._frame_rad: float | None = None
         self._estop = EstopLatch(cfg.robot_id, log)
         self._stale: dict[str, bool | None] = {"pose": None, "reference": None}
-        self.rejected = 0
-        """Mocap measurements the filter's gate rejected as outliers."""
-        self.odometry_jumps = 0
-        """Odometry steps too long for the base to have driven (not used to predict)."""
         self.pose_age_s: float | None = None
         self.reference_age_s: float | None = None
 
     @property
     def estimate(self) -> PoseEstimate | None:
-        return self._estimate
+        return self._tracker.estimate
+
+    @property
+    def rejected(self) -> int:
+        """Mocap measurements the filter's gate rejected as outliers."""
+        return self._tracker.rejected
+
+    @property
+    def odometry_jumps(self) -> int:
+        """Odometry steps too long for the base to have driven (not used to predict)."""
+        return self._tracker.odometry_jumps
 
     @property
     def estopped(self) -> bool:
@@ -149,11 +146,11 @@ class AgentCore:
         frame = 0.0 if reference is None else self._select_frame(reference.theta_rad)
         if estop:
             return ZERO, Status.ESTOP, None
-        if not pose_ok or self._estimate is None:
+        est = self._tracker.estimate
+        if not pose_ok or est is None:
             return ZERO, Status.STALE_POSE, None
         if not ref_ok or reference is None:
             return ZERO, Status.STALE_REFERENCE, None
-        est = self._estimate
         out = self._law(
             Pose2D(x_m=est.x_m, y_m=est.y_m, theta_rad=est.theta_rad),
             RefState(
@@ -170,59 +167,24 @@ class AgentCore:
         return out.sent, Status.TRACKING, out
 
     def _update_filter(self, stamp_ns: int, pose: Pose | None, odometry: Odometry | None) -> None:
-        if odometry is not None and (self._odom is None or odometry.tick != self._odom.tick):
-            last = self._odom
-            if last is not None and odometry.tick < last.tick:
-                self._odom_history.clear()  # the base restarted: its odometry frame is new
-            elif last is not None and self._estimate is not None:
-                increment = odometry_increment(_xyt(last), _xyt(odometry))
-                if self._drivable(increment, odometry.stamp_ns - last.stamp_ns):
-                    self._estimate = predict(self._estimate, increment, odometry.stamp_ns)
-                else:
-                    self.odometry_jumps += 1
-                    self._odom_history.clear()  # a new frame from here on
-                    log.warning(
-                        "%s: odometry jumped %.3f m / %.3f rad in %.3f s: not used (%d so far)",
-                        self.cfg.robot_id,
-                        math.hypot(increment[0], increment[1]),
-                        increment[2],
-                        (odometry.stamp_ns - last.stamp_ns) * 1e-9,
-                        self.odometry_jumps,
-                    )
-            self._odom = odometry
-            self._odom_history[odometry.tick] = _xyt(odometry)
-            while len(self._odom_history) > _ODOM_HISTORY:
-                self._odom_history.popitem(last=False)
+        tracker = self._tracker
+        if odometry is not None:
+            skipped = tracker.on_odometry(odometry.tick, odometry.stamp_ns, _xyt(odometry))
+            if skipped is not None:
+                log.warning(
+                    "%s: odometry jumped %.3f m / %.3f rad at tick %d: not used (%d so far)",
+                    self.cfg.robot_id,
+                    math.hypot(skipped[0], skipped[1]),
+                    skipped[2],
+                    odometry.tick,
+                    tracker.odometry_jumps,
+                )
         if pose is None or (pose.tick, pose.seq) == self._used_pose:
             return
         if pose.stamp_ns > stamp_ns + self.cfg.stale_ns:
             return  # measured "after" this tick by more than the watchdog allows: not real
         self._used_pose = (pose.tick, pose.seq)
-        x, y, th = self._brought_forward(pose)
-        if self._estimate is None:
-            self._estimate = seed(x, y, th, pose.stamp_ns)
-            return
-        self._estimate, accepted = correct(self._estimate, x, y, th, pose.stamp_ns, self.cfg.filter)
-        if not accepted:
-            self.rejected += 1
-
-    def _drivable(self, increment: XYT, dt_ns: int) -> bool:
-        """Whether the base could have moved by ``increment`` in ``dt_ns``."""
-        if dt_ns <= 0:
-            return False
-        dt_s, lim = dt_ns * 1e-9, self.cfg.limits
-        reach_m = _ODOM_SPEED_FACTOR * lim.u_max_mps * dt_s + _ODOM_SLACK_M
-        turn_rad = _ODOM_SPEED_FACTOR * lim.omega_max_radps * dt_s + _ODOM_SLACK_RAD
-        return math.hypot(increment[0], increment[1]) <= reach_m and abs(increment[2]) <= turn_rad
-
-    def _brought_forward(self, pose: Pose) -> XYT:
-        """The measurement moved by the odometry since its tick (mocap latency, in sim time)."""
-        then = self._odom_history.get(pose.tick)
-        if then is None or self._odom is None or self._odom.tick <= pose.tick:
-            return _xyt(pose)
-        dx, dy, dth = odometry_increment(then, _xyt(self._odom))
-        ox, oy = rotate(dx, dy, pose.theta_rad)
-        return pose.x_m + ox, pose.y_m + oy, wrap(pose.theta_rad + dth)
+        tracker.on_measurement(pose.tick, pose.stamp_ns, _xyt(pose))
 
     def _watch(
         self, what: str, msg: Message | None, stamp_ns: int, *, gone: bool = False

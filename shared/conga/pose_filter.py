@@ -121,3 +121,95 @@ def _gain(dt_s: float, tau_s: float) -> float:
     if tau_s <= 0:
         return 1.0
     return 1.0 - math.exp(-dt_s / tau_s)
+
+
+XYT = tuple[float, float, float]
+ODOMETRY_HISTORY = 256
+"""Ticks of odometry a tracker keeps to bring delayed measurements forward."""
+# An odometry step is used only if the base could have driven it: twice its limits, plus slack.
+_ODOM_SPEED_FACTOR = 2.0
+_ODOM_SLACK_M = 0.005
+_ODOM_SLACK_RAD = 0.05
+
+
+class PoseTracker:
+    """One robot's pose estimate from its odometry and its global measurements, tick by tick.
+
+    Odometry predicts (an increment the base could not have driven, e.g. a restarted base's new
+    frame, is skipped and counted in ``odometry_jumps``); each measurement is first brought forward
+    by the odometry since the tick it was taken at (mocap / UWB latency), then corrects through
+    :func:`correct` (gated: ``rejected`` counts outliers). The robot agent tracks its own robot
+    with one; the coordinator tracks every robot with one, so the arc length it propagates from is
+    as smooth as the estimate each agent steers by (UWB noise would otherwise shake every
+    follower's reference).
+    """
+
+    def __init__(self, cfg: FilterConfig, *, u_max_mps: float, omega_max_radps: float) -> None:
+        if not (math.isfinite(u_max_mps) and u_max_mps > 0):
+            raise ValueError(f"u_max_mps must be positive, got {u_max_mps}")
+        if not (math.isfinite(omega_max_radps) and omega_max_radps > 0):
+            raise ValueError(f"omega_max_radps must be positive, got {omega_max_radps}")
+        self.cfg = cfg
+        self._u_max = u_max_mps
+        self._omega_max = omega_max_radps
+        self._estimate: PoseEstimate | None = None
+        self._odom: tuple[int, int, XYT] | None = None  # (tick, stamp_ns, pose) of the last one
+        self._history: dict[int, XYT] = {}
+        self.rejected = 0
+        """Measurements the gate rejected as outliers."""
+        self.odometry_jumps = 0
+        """Odometry steps too long for the base to have driven (not used to predict)."""
+
+    @property
+    def estimate(self) -> PoseEstimate | None:
+        return self._estimate
+
+    def on_odometry(self, tick: int, stamp_ns: int, pose: XYT) -> XYT | None:
+        """Predict with the base's odometry pose of ``tick``; returns the increment it skipped as
+        a jump (None: used, or nothing to predict from). A repeat of the last tick is ignored."""
+        last = self._odom
+        if last is not None and tick == last[0]:
+            return None
+        skipped = None
+        if last is not None and tick < last[0]:
+            self._history.clear()  # the base restarted: its odometry frame is new
+        elif last is not None and self._estimate is not None:
+            increment = odometry_increment(last[2], pose)
+            if self._drivable(increment, stamp_ns - last[1]):
+                self._estimate = predict(self._estimate, increment, stamp_ns)
+            else:
+                self.odometry_jumps += 1
+                self._history.clear()  # a new frame from here on
+                skipped = increment
+        self._odom = (tick, stamp_ns, pose)
+        self._history[tick] = pose
+        if len(self._history) > ODOMETRY_HISTORY:
+            del self._history[next(iter(self._history))]  # the oldest (ticks only grow)
+        return skipped
+
+    def on_measurement(self, tick: int, stamp_ns: int, pose: XYT) -> bool:
+        """Correct with a global measurement taken at ``tick``; False if gated out as an outlier."""
+        x, y, th = self._brought_forward(tick, pose)
+        if self._estimate is None:
+            self._estimate = seed(x, y, th, stamp_ns)
+            return True
+        self._estimate, accepted = correct(self._estimate, x, y, th, stamp_ns, self.cfg)
+        if not accepted:
+            self.rejected += 1
+        return accepted
+
+    def _drivable(self, increment: XYT, dt_ns: int) -> bool:
+        if dt_ns <= 0:
+            return False
+        dt_s = dt_ns * 1e-9
+        reach_m = _ODOM_SPEED_FACTOR * self._u_max * dt_s + _ODOM_SLACK_M
+        turn_rad = _ODOM_SPEED_FACTOR * self._omega_max * dt_s + _ODOM_SLACK_RAD
+        return math.hypot(increment[0], increment[1]) <= reach_m and abs(increment[2]) <= turn_rad
+
+    def _brought_forward(self, tick: int, pose: XYT) -> XYT:
+        then = self._history.get(tick)
+        if then is None or self._odom is None or self._odom[0] <= tick:
+            return pose
+        dx, dy, dth = odometry_increment(then, self._odom[2])
+        ox, oy = rotate(dx, dy, pose[2])
+        return pose[0] + ox, pose[1] + oy, wrap(pose[2] + dth)

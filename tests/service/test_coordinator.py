@@ -8,6 +8,7 @@ import math
 import queue
 import time
 from collections.abc import Callable, Iterator
+from dataclasses import replace
 from pathlib import Path as FsPath
 
 import numpy as np
@@ -15,6 +16,7 @@ import pytest
 
 from conga import keys
 from conga.messages import (
+    Odometry,
     PathMessage,
     Pose,
     Reference,
@@ -26,6 +28,7 @@ from conga.messages import (
     Tick,
 )
 from conga.path import Path
+from conga.pose_filter import FilterConfig
 from conga.scenario import Scenario, parse
 from conga.telemetry import Telemetry, read_recording
 from services.common.bus import BusConfig, endpoint, free_ports, open_session
@@ -384,6 +387,53 @@ def test_replayed_teleop_commands_are_dropped_per_source() -> None:
     # an emergency stop is taken whatever its seq (the safe side of a replay)
     assert core.on_teleop(teleop(TeleopKind.ESTOP, due_ns=12 * DT_NS, seq=1))
     assert core.on_tick(tick(12)) is not None and core.estopped
+
+
+def _uwb_run(*, profile: str, seconds: float = 6.0) -> np.ndarray:
+    """Robots exactly on their references, measured with UWB noise (sigma 0.1 m) and exact
+    odometry; the follower tb1's reference s per tick."""
+    data = {
+        "fleet": {"spacing_m": SPACING_M, "speed_mps": V_CMD_MPS},
+        "robots": [{"id": rid} for rid in IDS],
+        "mocap": {"profile": "uwb"},
+    }
+    core = CoordinatorCore.from_scenario(parse(data, name="uwb"))
+    if profile == "raw":  # the same run with the optical filter: poses projected as they come
+        core = CoordinatorCore.from_scenario(
+            parse(data, name="uwb"), replace(core.cfg, pose_filter=FilterConfig())
+        )
+    assert core.cfg.filters_poses == (profile == "filtered")
+    rng = np.random.default_rng(5)
+    s_tb1 = []
+    for k in range(round(seconds / (DT_NS * 1e-9))):
+        s_ref = core.s_reference_m
+        p = core.path.evaluate(list(s_ref.values()))
+        for i, rid in enumerate(s_ref):
+            truth = (float(p.x_m[i]), float(p.y_m[i]), float(p.theta_rad[i]))
+            common = {"seq": k, "stamp_ns": k * DT_NS, "robot_id": rid, "tick": k}
+            assert core.on_odometry(
+                Odometry(**common, x_m=truth[0], y_m=truth[1], theta_rad=truth[2], v_mps=0.0,
+                         omega_radps=0.0)
+            )  # fmt: skip
+            noisy = (truth[0] + rng.normal(0, 0.1), truth[1] + rng.normal(0, 0.1), truth[2])
+            assert core.on_pose(
+                Pose(**common, x_m=noisy[0], y_m=noisy[1], theta_rad=noisy[2], sent_wall_ns=0)
+            )
+        out = core.on_tick(tick(k))
+        assert out is not None
+        s_tb1.append(by_id(out)["tb1"].s_m)
+    return np.array(s_tb1)
+
+
+def test_uwb_poses_are_filtered_with_odometry_before_they_move_the_references() -> None:
+    # the follower's reference advances V_cmd * dt per tick; UWB noise on the leader's measured s
+    # shakes it by centimetres per tick unless the coordinator filters like the agents do
+    jitter = {}
+    for profile in ("raw", "filtered"):
+        steps = np.diff(_uwb_run(profile=profile)[240:])  # after 2 s
+        jitter[profile] = float(np.std(steps))
+    assert jitter["filtered"] < 0.05 * jitter["raw"]  # measured: 1.7 mm vs 141 mm per tick
+    assert jitter["filtered"] < 0.003  # m per tick (V_cmd * dt = 1.5 mm)
 
 
 def test_time_propagation_mode_is_passed_through() -> None:
