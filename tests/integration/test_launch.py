@@ -36,6 +36,7 @@ duration_s = {duration}
 clock = "lockstep"
 """
 
+SCENARIOS = Path(__file__).parents[2] / "deploy" / "scenarios"
 CHILDREN = {"coordinator", "mocap_sim", "teleop", "robot_agent_a", "robot_agent_b", "robot_agent_c"}
 
 
@@ -75,6 +76,23 @@ def test_lockstep_run_meets_the_bars(tmp_path: Path) -> None:
     for rid in "abc":
         assert len(rec.series(f"robots/{rid}/truth/x")[0]) > 900  # 9 s at 120 Hz, from mocap_sim
         assert len(rec.series(f"robots/{rid}/errors/e1")[0]) > 900  # from each agent
+
+
+def test_uwb_line_follows_within_centimetres(tmp_path: Path) -> None:
+    # UWB: 0.1 m noise at 50 Hz. Projected raw, the leader's noisy s moved every follower's
+    # reference (measured: followers 13-14 cm RMS, gap errors 16.5 cm RMS, up to 90 cm); the
+    # coordinator filters with odometry as the agents do (measured: 1.4-1.8 cm, 1.7 cm, 7.7 cm).
+    run_dir = tmp_path / "run"
+    proc = launch(SCENARIOS / "tb3_uwb.toml", run_dir)
+    out = finish(proc)
+    assert proc.returncode == 0, out
+    m = json.loads((run_dir / "metrics.json").read_text())
+    for rid, r in m["robots"].items():
+        assert r["pos_err_rms_m"] <= 0.03, rid
+    sp = m["spacing"]
+    assert sp["gap_err_rms_m"] <= 0.04
+    assert max(abs(sp["gap_err_min_m"]), abs(sp["gap_err_max_m"])) <= 0.15
+    assert m["min_separation_m"] >= 0.8
 
 
 def test_time_baseline_runs_too(tmp_path: Path) -> None:
