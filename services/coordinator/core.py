@@ -1,14 +1,15 @@
 """The coordinator's logic without Zenoh: the shared path, the roster, reference propagation, the
 teleop queue, the estop latch, and the fault handling (membership, obstacles, detours, restart).
 
-The loop feeds it decoded messages (``on_pose``, ``on_teleop``, ``on_alive``) and, on every
-``Tick``, calls ``on_tick``, which returns everything to publish and log for that tick
-(:class:`TickOutput`). All times are simulation time taken from message stamps, so a lockstep run
-is deterministic.
+The loop feeds it decoded messages (``on_pose``, ``on_odometry``, ``on_teleop``, ``on_alive``)
+and, on every ``Tick``, calls ``on_tick``, which returns everything to publish and log for that
+tick (:class:`TickOutput`). All times are simulation time taken from message stamps, so a
+lockstep run is deterministic.
 
 Per tick, in this order: apply the teleop commands that are due (stamp <= tick stamp, in arrival
-order); project every robot's latest measured pose onto the path; take over a restored state
-(first tick after a restart, :mod:`.restore`); membership (liveliness changes, pose timeout, stuck:
+order); project every robot's latest measured pose onto the path (filtered with its odometry for
+UWB-grade localisation, :mod:`.measured`); take over a restored state (first tick after a
+restart, :mod:`.restore`); membership (liveliness changes, pose timeout, stuck:
 :mod:`.membership`), a waiting robot behind the tail joins it; obstacles (a lost robot in the way:
 detour spliced in, or the robots behind capped: :mod:`.obstacles`); propagate the references (or
 hold them under estop); joining robots that hold their place become followers; keep road ahead of
@@ -45,7 +46,6 @@ from conga.messages import (
     Tick,
 )
 from conga.path import Path, PathError
-from conga.pose_filter import PoseTracker
 from conga.propagation import (
     PropagationState,
     RobotReference,
@@ -58,6 +58,7 @@ from conga.replan import extend, extend_straight
 from conga.scenario import Scenario, initial_path
 from services.coordinator import membership as mb
 from services.coordinator.config import CoordinatorConfig, CoordinatorError
+from services.coordinator.measured import Measured
 from services.coordinator.obstacles import Obstacles
 from services.coordinator.restore import Resume
 
@@ -71,15 +72,10 @@ _MAX_STRAIGHT_EXTENSIONS = 16  # per tick; one is enough unless goal_m < keep_ah
 _EMPTY = PropagationState(order=(), s_ref_m=(), offset_m=(), u_ref_mps=())
 _JOIN_BEHIND_M = 0.05  # a waiting robot joins once this far behind the tail's guard distance
 _START = "start"
-_HISTORY_POSES = 128
-_VELOCITY_WINDOW_NS = 300_000_000
-_MAX_COAST_MPS = 0.3  # a lost robot's velocity estimate is clipped to this (noisy localisation)
-_MEDIAN_POSES = 15
 _CLOSE_LOOKAHEAD_M = 0.5  # offsets stop slewing when the path this far ahead bends tightly
 _CLOSE_MARGIN_MPS = 0.005
 _CLOSE_TOL_M = 0.02  # a follower this much further back than its place makes the line wait
 _RESTORED = "restored"
-_ANY_MPS, _ANY_RADPS = 10.0, 20.0  # odometry plausibility for a robot of unknown limits
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -126,10 +122,7 @@ class CoordinatorCore:
         start = initial_state(cfg.robot_ids, s_leader_m, cfg.propagation)
         self._prop = _EMPTY
         self._s_meas: dict[str, float] = dict(zip(start.order, start.s_ref_m, strict=True))
-        self._poses: dict[str, Pose] = {}
-        self._trackers: dict[str, PoseTracker] = {}  # with cfg.filters_poses (UWB-grade noise)
-        self._unfiltered: dict[str, Pose] = {}
-        self._history: dict[str, deque[Pose]] = {}
+        self._meas = Measured(cfg)
         self._order: tuple[str, ...] = ()
         self._states: dict[str, RobotState] = {}
         self._speed_mps = cfg.speed_mps
@@ -304,44 +297,19 @@ class CoordinatorCore:
         self._joining.discard(robot_id)
         self._waiting.discard(robot_id)
         self._stuck.forget(robot_id)
-        pose = self._poses.get(robot_id)
+        pose = self._meas.get(robot_id)
         if pose is not None:
             self._hold_pose[robot_id] = (pose.x_m, pose.y_m, pose.theta_rad)
             if robot_id not in self._obstacles:
-                self._obstacles.add(robot_id, *self._motion(robot_id))
+                self._obstacles.add(robot_id, *self._meas.motion(robot_id))
         log.warning("robot %s lost (%s)", robot_id, reason)
         order = tuple(rid for rid in self._order if rid != robot_id)
         self.set_order(order, mb.RosterChange(reason=reason, robot=robot_id))
 
-    def _motion(self, robot_id: str) -> tuple[tuple[float, float], tuple[float, float]]:
-        """Position now and velocity: a least-squares line through the last
-        ``_VELOCITY_WINDOW_S`` of poses (two poses one tick apart would turn 1 mm of noise into
-        0.2 m/s). Too few poses: the latest one, at rest."""
-        hist = self._history[robot_id]
-        newest = hist[-1]
-        recent = [p for p in hist if newest.stamp_ns - p.stamp_ns <= _VELOCITY_WINDOW_NS]
-        t = np.array([(p.stamp_ns - newest.stamp_ns) / _NS_PER_S for p in recent])
-        if len(recent) < 3 or float(t[-1] - t[0]) < 0.5e-9 * _VELOCITY_WINDOW_NS:
-            return (newest.x_m, newest.y_m), (0.0, 0.0)
-        xy = np.array([(p.x_m, p.y_m) for p in recent])
-        tc = t - t.mean()
-        v = (tc @ (xy - xy.mean(axis=0))) / float(tc @ tc)
-        at = xy.mean(axis=0) - t.mean() * v  # the line at t = 0 (the newest stamp)
-        speed = float(np.hypot(*v))
-        if speed > _MAX_COAST_MPS:
-            v *= _MAX_COAST_MPS / speed
-        return (float(at[0]), float(at[1])), (float(v[0]), float(v[1]))
-
-    def _median_xy(self, robot_id: str) -> tuple[float, float]:
-        """Where a standing robot is: the median of its last poses (robust to an outlier)."""
-        hist = list(self._history[robot_id])[-_MEDIAN_POSES:]
-        xy = np.median(np.array([(p.x_m, p.y_m) for p in hist]), axis=0)
-        return (float(xy[0]), float(xy[1]))
-
     def _back(self, robot_id: str, reason: str) -> None:
         """A lost robot is usable again: it waits (an obstacle, holding still) to join the tail."""
         self._waiting.add(robot_id)
-        pose = self._poses.get(robot_id)
+        pose = self._meas.get(robot_id)
         if pose is not None:
             self._hold_pose[robot_id] = (pose.x_m, pose.y_m, pose.theta_rad)
             if robot_id not in self._obstacles:
@@ -364,13 +332,13 @@ class CoordinatorCore:
         now = self._now_ns
         timeout_ns = round(self.cfg.pose_timeout_s * _NS_PER_S)
         for rid in self._order:
-            pose = self._poses.get(rid)
+            pose = self._meas.get(rid)
             seen_ns = pose.stamp_ns if pose is not None else self._first_stamp_ns or 0
             if now - seen_ns > timeout_ns:
                 self._lose(rid, mb.POSE_TIMEOUT)
         self._watch_stuck()
         for rid, reason in list(self._lost_reason.items()):
-            pose = self._poses.get(rid)
+            pose = self._meas.get(rid)
             back = reason == mb.POSE_TIMEOUT and rid not in self._order
             back = back and rid not in self._waiting and self._alive.get(rid) is not False
             if back and pose is not None and now - pose.stamp_ns <= timeout_ns:
@@ -379,7 +347,7 @@ class CoordinatorCore:
     def _watch_stuck(self) -> None:
         refs = self.s_reference_m
         for i, rid in enumerate(self._order):
-            pose = self._poses.get(rid)
+            pose = self._meas.get(rid)
             if pose is None or rid not in refs:
                 continue
             if self._estop:
@@ -395,14 +363,15 @@ class CoordinatorCore:
         """A waiting robot joins at the tail once the whole line has passed it."""
         guard = self.cfg.propagation.guard_m + self.cfg.propagation.guard_margin_m
         for rid in sorted(self._waiting, key=self.cfg.robot_ids.index):
-            if rid not in self._poses:
+            me = self._meas.get(rid)
+            if me is None:
                 continue
             if self._order:
                 tail = self._order[-1]
                 if self._s_meas[rid] > self._s_meas[tail] - guard - _JOIN_BEHIND_M:
                     continue
                 # Beside a detour arc length understates distance: be clear on the ground too.
-                me, them = self._poses[rid], self._poses.get(tail)
+                them = self._meas.get(tail)
                 if them is not None and math.hypot(me.x_m - them.x_m, me.y_m - them.y_m) < guard:
                     continue
             self._waiting.discard(rid)
@@ -420,7 +389,7 @@ class CoordinatorCore:
         for i, rid in enumerate(self._prop.order):
             if rid not in self._joining:
                 continue
-            pose, ref = self._poses.get(rid), refs[i]
+            pose, ref = self._meas.get(rid), refs[i]
             near = pose is not None and (
                 math.hypot(pose.x_m - ref.x_m, pose.y_m - ref.y_m) < self.cfg.join_tol_m
             )
@@ -440,17 +409,9 @@ class CoordinatorCore:
         if pose.robot_id not in self._known:
             self._drop("unknown_robot")
             return False
-        last = self._poses.get(pose.robot_id)
-        if last is not None and pose.tick < last.tick:
+        if not self._meas.add_pose(pose):
             self._drop("old_pose")
             return False
-        hist = self._history.setdefault(pose.robot_id, deque(maxlen=_HISTORY_POSES))
-        if hist and hist[-1].tick == pose.tick:
-            hist.pop()
-        hist.append(pose)
-        self._poses[pose.robot_id] = pose
-        if self.cfg.filters_poses:
-            self._unfiltered[pose.robot_id] = pose  # corrects at the tick, after its odometry
         return True
 
     def on_odometry(self, odom: Odometry) -> bool:
@@ -459,42 +420,8 @@ class CoordinatorCore:
         if odom.robot_id not in self._known:
             self._drop("unknown_robot")
             return False
-        tracker = self._tracker(odom.robot_id)
-        if tracker is not None:
-            tracker.on_odometry(odom.tick, odom.stamp_ns, (odom.x_m, odom.y_m, odom.theta_rad))
+        self._meas.add_odometry(odom)
         return True
-
-    def _tracker(self, robot_id: str) -> PoseTracker | None:
-        if not self.cfg.filters_poses:
-            return None
-        tracker = self._trackers.get(robot_id)
-        if tracker is None:
-            lim = self.cfg.limits.get(robot_id)
-            u_max, w_max = (lim.u_max_mps, lim.omega_max_radps) if lim else (_ANY_MPS, _ANY_RADPS)
-            tracker = self._trackers[robot_id] = PoseTracker(
-                self.cfg.pose_filter, u_max_mps=u_max, omega_max_radps=w_max
-            )
-        return tracker
-
-    def _filter_poses(self) -> None:
-        """Correct each tracker with the newest pose since the last tick. Poses come before the
-        same tick's odometry on the wire; applying them at the tick puts the odometry first, so a
-        measurement is not moved on by the motion it already shows."""
-        for rid, pose in self._unfiltered.items():
-            tracker = self._tracker(rid)
-            if tracker is not None:
-                xyt = (pose.x_m, pose.y_m, pose.theta_rad)
-                tracker.on_measurement(pose.tick, pose.stamp_ns, xyt)
-        self._unfiltered.clear()
-
-    def _xy(self, robot_id: str) -> tuple[float, float]:
-        """Where a robot is for projecting: its filtered pose, or the measured one."""
-        tracker = self._trackers.get(robot_id)
-        est = None if tracker is None else tracker.estimate
-        if est is not None:
-            return est.x_m, est.y_m
-        pose = self._poses[robot_id]
-        return pose.x_m, pose.y_m
 
     def on_teleop(self, cmd: TeleopCommand) -> bool:
         """Queue a command; it is applied at the first tick whose stamp is >= its ``stamp_ns``.
@@ -527,7 +454,7 @@ class CoordinatorCore:
             self._first_stamp_ns = tick.stamp_ns
         path_before = self._path
         self._apply_due_teleop(tick.stamp_ns)
-        self._filter_poses()
+        self._meas.filter()
         self._project()
         self._take_over()
         self._membership()
@@ -619,7 +546,7 @@ class CoordinatorCore:
         return seq
 
     def _reference(self, r: RobotReference, tick: Tick) -> Reference:
-        pose = self._poses.get(r.robot_id)
+        pose = self._meas.get(r.robot_id)
         role = Role.HOLD if self._estop else (Role.LEADER if r.index == 0 else Role.FOLLOWER)
         return Reference(
             seq=self._next_seq(r.robot_id),
@@ -645,7 +572,7 @@ class CoordinatorCore:
             held = self._hold_pose.get(rid)
             if rid in self._order or held is None or not self._alive.get(rid, False):
                 continue
-            pose = self._poses.get(rid)
+            pose = self._meas.get(rid)
             out.append(
                 Reference(
                     seq=self._next_seq(rid),
@@ -714,19 +641,19 @@ class CoordinatorCore:
     def _project(self) -> None:
         """Measured s of the line and of robots waiting to rejoin; lost robots widen obstacles."""
         wanted = {*self._order, *self._waiting, *(self._resume.order if self._resume else ())}
-        ids = [rid for rid in self.cfg.robot_ids if rid in self._poses and rid in wanted]
+        ids = [rid for rid in self.cfg.robot_ids if rid in self._meas and rid in wanted]
         guessed = [rid for rid in ids if rid in self._s_meas]
         fresh = [rid for rid in ids if rid not in self._s_meas]
         for group, window in ((guessed, self.cfg.window_m), (fresh, None)):
             if not group:
                 continue
-            points = np.array([self._xy(rid) for rid in group])
+            points = np.array([self._meas.xy(rid) for rid in group])
             guess = None if window is None else np.array([self._s_meas[rid] for rid in group])
             s = self._path.project_many(points, s_guess_m=guess, window_m=window)
             self._s_meas.update(zip(group, (float(v) for v in s), strict=True))
-        for rid in self._poses:
+        for rid in self._meas:
             if rid in self._obstacles:
-                self._obstacles.observe(rid, self._median_xy(rid))
+                self._obstacles.observe(rid, self._meas.median_xy(rid))
 
     def _take_over(self) -> None:
         """First tick after a restore: every stored reference is where the line goes on from."""
@@ -746,7 +673,7 @@ class CoordinatorCore:
         self._order = order
         self._joining &= set(order)
         for rid in self.cfg.robot_ids:
-            pose = self._poses.get(rid)
+            pose = self._meas.get(rid)
             if rid in order or pose is None:
                 continue
             self._hold_pose[rid] = (pose.x_m, pose.y_m, pose.theta_rad)
