@@ -227,8 +227,13 @@ class FleetResult:
     latency_ms: np.ndarray
     tick_wall_ns: np.ndarray
     """Wall arrival time of each Tick at the observer, in tick order."""
+    tick_numbers: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    """The tick number of each of ``tick_wall_ns``."""
     commands: dict[str, np.ndarray] = field(default_factory=dict)
-    """Per robot, rows (wall arrival ns, tick) of its commands at the observer."""
+    """Per robot, rows (wall arrival ns, tick, pose_sent_wall_ns) of its commands at the
+    observer."""
+    references: dict[str, np.ndarray] = field(default_factory=dict)
+    """Per robot, rows (wall arrival ns, tick) of its references at the observer."""
     usage: dict[str, Usage] = field(default_factory=dict)
 
     exit_codes: dict[str, int | None] = field(default_factory=dict)
@@ -335,7 +340,11 @@ def read_result(handle: FleetHandle, code: int, wall_s: float) -> FleetResult:
     obs = json.loads(obs_path.read_text()) if obs_path.exists() else {"ticks": [], "commands": {}}
     ticks = sorted(obs["ticks"], key=lambda r: r[1])
     tick_ns = np.array([t for t, _ in ticks], dtype=np.int64)
+    tick_numbers = np.array([k for _, k in ticks], dtype=np.int64)
     commands = {rid: np.array(rows, dtype=np.int64) for rid, rows in obs["commands"].items()}
+    references = {
+        rid: np.array(rows, dtype=np.int64) for rid, rows in obs.get("references", {}).items()
+    }
     # CPU over the ticking window, skipping its first second (start-up transients).
     t0 = float(tick_ns[0]) * 1e-9 + 1.0 if len(tick_ns) else 0.0
     t1 = float(tick_ns[-1]) * 1e-9 if len(tick_ns) else 0.0
@@ -349,7 +358,9 @@ def read_result(handle: FleetHandle, code: int, wall_s: float) -> FleetResult:
         mocap=_mocap_summary(run_dir / "mocap_sim.log"),
         latency_ms=_latency(run_dir),
         tick_wall_ns=tick_ns,
+        tick_numbers=tick_numbers,
         commands=commands,
+        references=references,
         usage=_usage(run_dir, t0, t1),
         exit_codes=dict(meta.get("exit_codes", {})),
         losses=_losses(run_dir / "coordinator.log"),

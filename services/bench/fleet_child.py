@@ -62,6 +62,7 @@ class _Observer:
 
     ticks: list[tuple[int, bytes]] = field(default_factory=list)
     commands: list[tuple[int, str, bytes]] = field(default_factory=list)
+    references: list[tuple[int, str, bytes]] = field(default_factory=list)
     first_tick: threading.Event = field(default_factory=threading.Event)
 
     def on_tick(self, sample: zenoh.Sample) -> None:
@@ -71,8 +72,11 @@ class _Observer:
     def on_command(self, sample: zenoh.Sample) -> None:
         self.commands.append((time.time_ns(), str(sample.key_expr), sample.payload.to_bytes()))
 
+    def on_reference(self, sample: zenoh.Sample) -> None:
+        self.references.append((time.time_ns(), str(sample.key_expr), sample.payload.to_bytes()))
+
     def to_json(self) -> dict[str, Any]:
-        from conga.messages import DecodeError, Tick, VelocityCommand
+        from conga.messages import DecodeError, Reference, Tick, VelocityCommand
 
         ticks = []
         for t_ns, payload in self.ticks:
@@ -86,8 +90,16 @@ class _Observer:
                 cmd = VelocityCommand.decode(payload)
             except DecodeError:
                 continue
-            commands.setdefault(keys.robot_from_key(key), []).append([t_ns, cmd.tick])
-        return {"ticks": ticks, "commands": commands}
+            row = [t_ns, cmd.tick, cmd.pose_sent_wall_ns]
+            commands.setdefault(keys.robot_from_key(key), []).append(row)
+        references: dict[str, list[list[int]]] = {}
+        for t_ns, key, payload in self.references:
+            try:
+                ref = Reference.decode(payload)
+            except DecodeError:
+                continue
+            references.setdefault(keys.robot_from_key(key), []).append([t_ns, ref.tick])
+        return {"ticks": ticks, "commands": commands, "references": references}
 
 
 @dataclass
@@ -144,6 +156,7 @@ class BenchLaunch(launch.Launch):
         s, obs = self._obs_session, self.observer
         s.declare_subscriber(keys.tick(self.fleet), obs.on_tick)
         s.declare_subscriber(keys.all_commands(self.fleet), obs.on_command)
+        s.declare_subscriber(keys.all_references(self.fleet), obs.on_reference)
         self._sampler = Sampler(pids=lambda: dict(self._pids))
         self._sampler.start()
         if self.profile:

@@ -13,7 +13,7 @@ import numpy as np
 
 from services.bench import rate, zenoh_floor
 from services.bench.context import Context
-from services.bench.fleet import require
+from services.bench.fleet import FleetResult, require
 from services.bench.table import Row, Table, load_text, percentiles
 
 NAME = "latency"
@@ -37,7 +37,61 @@ def _row(what: str, hops: int, ms: np.ndarray, floor_p50: float, chain_p50: floa
     }
 
 
-def run(ctx: Context) -> Table:
+def stages_ms(result: FleetResult) -> dict[str, np.ndarray]:
+    """Per (tick, robot), where the pose -> command time went, on the observer's wall clock:
+    mocap_sim (pose stamped -> its Tick seen), coordinator (Tick -> that robot's reference),
+    agent (reference -> command), and the whole. First arrivals only; a tick missing a piece is
+    left out."""
+    tick_at: dict[int, int] = {}
+    for t_ns, k in zip(result.tick_wall_ns.tolist(), result.tick_numbers.tolist(), strict=True):
+        tick_at.setdefault(k, t_ns)
+    out: dict[str, list[float]] = {"mocap_sim": [], "coordinator": [], "agent": [], "total": []}
+    for rid, cmds in result.commands.items():
+        refs = result.references.get(rid)
+        if refs is None or not len(refs) or cmds.shape[1] < 3:
+            continue
+        ref_at: dict[int, int] = {}
+        for t_ns, k in refs.tolist():
+            ref_at.setdefault(k, t_ns)
+        seen: set[int] = set()
+        for t_cmd, k, pose_sent in cmds.tolist():
+            if k in seen or k not in tick_at or k not in ref_at or pose_sent <= 0:
+                continue
+            seen.add(k)
+            t_tick, t_ref = tick_at[k], ref_at[k]
+            out["mocap_sim"].append((t_tick - pose_sent) * 1e-6)
+            out["coordinator"].append((t_ref - t_tick) * 1e-6)
+            out["agent"].append((t_cmd - t_ref) * 1e-6)
+            out["total"].append((t_cmd - pose_sent) * 1e-6)
+    return {k: np.array(v) for k, v in out.items()}
+
+
+def breakdown(result: FleetResult) -> Table:
+    parts = stages_ms(result)
+    what = {
+        "mocap_sim": "mocap_sim: pose stamped -> Tick out (poses, odometry, Tick; 1 hop)",
+        "coordinator": "coordinator: Tick -> reference (on_tick for the line; 1 hop)",
+        "agent": "agent: reference -> command (filter, law, put; 1 hop)",
+        "total": "pose stamped -> command (the whole)",
+    }
+    rows = []
+    for key, label in what.items():
+        ms = parts[key]
+        p50, p90, p99 = percentiles(ms, (50, 90, 99))
+        rows.append({"stage": label, "n": len(ms), "p50 ms": p50, "p90 ms": p90, "p99 ms": p99})
+    return Table(
+        name=NAME,
+        title=f"1b. Where the fleet's latency goes ({ROBOTS} TB3, realtime, same run)",
+        columns=tuple(rows[0]),
+        rows=rows,
+        notes=[
+            "arrival times at one observer peer (the bench's launcher process), per tick and "
+            "robot; every stage includes one Zenoh hop and the observer's own callback delay",
+        ],
+    )
+
+
+def run(ctx: Context) -> list[Table]:
     samples = ctx.pick(400, 200)
     duration_s = ctx.pick(rate.DURATION_S, 5.0)
     before = zenoh_floor.measure(samples=samples)
@@ -70,10 +124,11 @@ def run(ctx: Context) -> Table:
         f"{100 * rt.miss_fraction():.1f} % of commands missed their deadline, "
         f"{100 * rt.overrun_fraction():.1f} % of ticks overran; {load} during the fleet run",
     ]
-    return Table(
+    table = Table(
         name=NAME,
         title="1. Latency: fleet pose->command vs Zenoh's floor (same run)",
         columns=tuple(rows[0]),
         rows=rows,
         notes=notes,
     )
+    return [table, breakdown(rt)]

@@ -514,6 +514,8 @@ class MocapSimLoop:
         self._report_falls(now_s)
         frames = self._model.step(k, truths)
         wall_ns = time.time_ns()
+        # What the fleet needs for tick k (poses, odometry, then the Tick) goes out first; ground
+        # truth and telemetry, for the recording only, after it: off every command's path.
         for f in frames:
             key = keys.pose(fleet, f.robot_id)
             pose = Pose(
@@ -527,13 +529,18 @@ class MocapSimLoop:
                 sent_wall_ns=wall_ns,
             )
             self._put(key, pose.encode())
-            tel.log_measured_pose(f.robot_id, f.x_m, f.y_m, f.theta_rad)
         for rid, sim in self._sims.items():
             odom = sim.firmware.update_odometry(*sim.body.wheel_angles(), now_s)
             key = keys.odom(fleet, rid)
             msg = odom.message(rid, seq=self._next_seq(key), stamp_ns=stamp_ns, tick=k)
             self._put(key, msg.encode())
-            x, y, theta = truths[rid]
+        self._put(
+            keys.tick(fleet), Tick(seq=k, stamp_ns=stamp_ns, tick=k, dt_ns=self._dt_ns).encode()
+        )
+        self._mark_published(k)
+        for f in frames:
+            tel.log_measured_pose(f.robot_id, f.x_m, f.y_m, f.theta_rad)
+        for rid, (x, y, theta) in truths.items():
             key = keys.truth(fleet, rid)
             truth = Pose(
                 seq=self._next_seq(key),
@@ -547,10 +554,6 @@ class MocapSimLoop:
             )
             self._put(key, truth.encode())
             tel.log_truth(rid, x, y, theta)
-        self._put(
-            keys.tick(fleet), Tick(seq=k, stamp_ns=stamp_ns, tick=k, dt_ns=self._dt_ns).encode()
-        )
-        self._mark_published(k)
 
     def _apply_faults(self, stamp_ns: int) -> None:
         """Schedule the FaultEvents that came in; start those due at this tick."""

@@ -282,7 +282,9 @@ class AgentService:
             )
 
         self._declared += [
-            s.declare_subscriber(keys.pose(f, rid), small(Pose, self._offer(inputs.offer_pose))),
+            s.declare_subscriber(
+                keys.pose(f, rid), small(Pose, self._offer(inputs.offer_pose, wake=False))
+            ),
             s.declare_subscriber(
                 keys.reference(f, rid), small(Reference, self._offer(inputs.offer_reference))
             ),
@@ -315,14 +317,21 @@ class AgentService:
             self._cfg.filter,
         )
 
-    def _offer(self, offer: Callable[[Any], str | None]) -> Callable[[Any], None]:
-        """A delivery callback: keep the message if ``offer`` takes it, else count why not."""
+    def _offer(
+        self, offer: Callable[[Any], str | None], *, wake: bool = True
+    ) -> Callable[[Any], None]:
+        """A delivery callback: keep the message if ``offer`` takes it, else count why not.
+
+        ``wake=False``: do not wake the loop for it (a pose alone never completes a tick; the
+        Tick after it does), which saves a thread hand-off per message.
+        """
         rid = self._cfg.robot_id
 
         def deliver(msg: Message) -> None:
             why = offer(msg)
             if why is None:
-                self._mail.notify()
+                if wake:
+                    self._mail.notify()
                 return
             robot = getattr(msg, "robot_id", None)
             tick = getattr(msg, "tick", getattr(msg, "path_id", None))

@@ -98,6 +98,8 @@ def _show(value: object) -> str:
 
 
 def _count(value: object) -> int:
+    if type(value) is int and 0 <= value < _COUNT_END:
+        return value  # the common case, without the ABC checks (hot: every message field)
     if isinstance(value, bool) or not isinstance(value, numbers.Integral):
         raise ValueError(f"expected an int, got {_show(value)}")
     if not 0 <= int(value) < _COUNT_END:
@@ -112,6 +114,8 @@ def _positive_count(value: object) -> int:
 
 
 def _real(value: object) -> float:
+    if type(value) is float and math.isfinite(value):
+        return value  # the common case, without the ABC checks (hot: every message field)
     if isinstance(value, bool) or not isinstance(value, numbers.Real):
         raise ValueError(f"expected a float, got {_show(value)}")
     try:

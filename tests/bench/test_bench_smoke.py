@@ -12,10 +12,11 @@ import sys
 import tomllib
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from conga.scenario import parse
-from services.bench import fleet, lease
+from services.bench import fleet, latency, lease
 from services.bench.procstat import ProcSample, window_usage
 from services.bench.profile import summarize
 from services.bench.table import Table, format_table
@@ -160,3 +161,36 @@ def test_hogs_burn_cpu_while_held_and_are_reaped_after() -> None:
     for pid in pids:
         with pytest.raises(ProcessLookupError):
             os.kill(pid, 0)  # killed and reaped: the pid is gone
+
+
+MS = 1_000_000
+# rows (arrival, tick, pose_sent): tick 3's command came twice (the first one counts)
+COMMANDS = [
+    [15 * MS, 0, 9 * MS],
+    [26 * MS, 1, 19 * MS],
+    [36 * MS, 3, 28 * MS],
+    [39 * MS, 3, 28 * MS],
+]
+
+
+def test_latency_stages_split_each_command_at_its_tick_and_reference() -> None:
+    ms = MS
+    result = fleet.FleetResult(
+        name="synthetic",
+        run_dir=Path("."),
+        returncode=0,
+        wall_s=1.0,
+        load_before="",
+        metrics={},
+        mocap={},
+        latency_ms=np.zeros(0),
+        tick_wall_ns=np.array([10 * ms, 20 * ms, 30 * ms], dtype=np.int64),
+        tick_numbers=np.array([0, 1, 3], dtype=np.int64),  # the observer missed tick 2
+        commands={"a": np.array(COMMANDS, dtype=np.int64)},
+        references={"a": np.array([[12 * ms, 0], [23 * ms, 1], [33 * ms, 3]], dtype=np.int64)},
+    )
+    parts = latency.stages_ms(result)
+    assert parts["mocap_sim"].tolist() == [1.0, 1.0, 2.0]
+    assert parts["coordinator"].tolist() == [2.0, 3.0, 3.0]
+    assert parts["agent"].tolist() == [3.0, 3.0, 3.0]
+    assert parts["total"].tolist() == [6.0, 7.0, 8.0]
