@@ -87,6 +87,9 @@ def test_rejoin_at_the_tail(tmp_path: Path) -> None:
     assert m["final_order"][0] == "tb0"
     assert m["robots"]["tb1"]["final_role"] == "follower"
     assert m["min_separation_m"] >= 0.5
+    (fault,) = m["faults"]
+    # it joined ~24 s, followed ~36 s, and closed up to the spacing (measured: by ~42 s)
+    assert fault["gap_closed_s"] is not None and fault["gap_closed_s"] <= 41.0
 
 
 def test_coordinator_restart_stops_then_resumes(tmp_path: Path) -> None:
