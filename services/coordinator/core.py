@@ -721,7 +721,9 @@ class CoordinatorCore:
         # while one is open the line waits (see _line_speed).
         spacing, targets = self.cfg.propagation.spacing_m, {}
         order, offsets = self._prop.order, self._prop.offset_m
-        limits = self._speed_limits_ahead()
+        # Only a robot away from its place needs its speed limit (the curvature ahead of it).
+        resting = all(off == i * spacing for i, off in enumerate(offsets))
+        limits = [math.inf] * len(order) if resting else self._speed_limits_ahead()
         closing = [
             i
             for i in range(1, len(order))

@@ -151,9 +151,17 @@ def _text(value: object) -> str:
     return str(value)
 
 
+_SEEN_IDS: set[str] = set()  # ids already matched (a fleet has a handful; bounded below)
+_SEEN_IDS_MAX = 4096
+
+
 def _id(value: object) -> str:
+    if type(value) is str and value in _SEEN_IDS:
+        return value
     if not is_valid_id(value):
         raise ValueError(f"expected an id matching {ID_PATTERN}, got {_show(value)}")
+    if type(value) is str and len(_SEEN_IDS) < _SEEN_IDS_MAX:
+        _SEEN_IDS.add(value)
     return str(value)
 
 
@@ -222,13 +230,45 @@ def _xy(value: object) -> tuple[float, float]:
 
 
 def _samples(value: object) -> tuple[tuple[float, float], ...]:
-    return _each(_xy, _items(value, MAX_SAMPLES))
+    fast = _plain_pairs(value)
+    return fast if fast is not None else _each(_xy, _items(value, MAX_SAMPLES))
 
 
 def _float_or_floats(value: object) -> float | tuple[float, ...]:
     if isinstance(value, numbers.Real):
         return _real(value)
-    return _each(_real, _items(value, MAX_SAMPLES))
+    fast = _plain_floats(value)
+    return fast if fast is not None else _each(_real, _items(value, MAX_SAMPLES))
+
+
+# Fast paths for the long lists of a path (thousands of numbers, validated by every agent on every
+# path message): plain lists of finite floats pass in one sweep; anything else (ints, numpy
+# scalars, a bad value) takes the checked path, which names what is wrong.
+
+
+def _plain_floats(value: object) -> tuple[float, ...] | None:
+    if not isinstance(value, list | tuple) or len(value) > MAX_SAMPLES:
+        return None
+    items = tuple(value)
+    # sum() propagates inf and nan (and may overflow: then the checked path decides)
+    if all(type(v) is float for v in items) and math.isfinite(sum(items)):
+        return items
+    return None
+
+
+def _plain_pairs(value: object) -> tuple[tuple[float, float], ...] | None:
+    if not isinstance(value, list | tuple) or len(value) > MAX_SAMPLES:
+        return None
+    out: list[tuple[float, float]] = []
+    for p in value:
+        if not isinstance(p, list | tuple) or len(p) != 2:
+            return None
+        x, y = p
+        if type(x) is not float or type(y) is not float:
+            return None
+        out.append((x, y))
+    total = sum(x + y for x, y in out)
+    return tuple(out) if math.isfinite(total) else None
 
 
 def _segment_value(value: object) -> str | int | float | tuple[float | tuple[float, ...], ...]:

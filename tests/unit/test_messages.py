@@ -729,3 +729,29 @@ def test_edge_values_are_accepted(cls: type[m.Message], change: dict[str, Any]) 
     msg = dataclasses.replace(EXAMPLES[cls], **change)
     assert cls.decode(msg.encode()) == msg
     assert cls.decode(pack(raw(EXAMPLES[cls]) | change)) == msg
+
+
+@pytest.mark.parametrize(
+    ("samples", "message"),
+    [
+        ([[0.0, 1.0], [2.0, math.nan], [4.0, 5.0]], r"samples_xy: \[1\]: \[1\]: must be finite"),
+        ([[0.0, 1.0], [math.inf, -math.inf]], r"samples_xy: \[1\]: \[0\]: must be finite"),
+        ([[0.0, 1.0], [2.0]], r"samples_xy: \[1\]: expected \[x, y\]"),
+        ([[0.0, 1.0]] * (m.MAX_SAMPLES + 1), "more than"),
+    ],
+)
+def test_long_float_lists_are_checked_as_strictly_as_short_ones(
+    samples: list[list[float]], message: str
+) -> None:
+    # plain lists of finite floats take a fast path (a path is thousands of numbers); anything
+    # else falls back to the checked path, which names the bad item
+    with pytest.raises(ValueError, match=message):
+        dataclasses.replace(EXAMPLES[m.PathMessage], samples_xy=samples)
+    huge = [[1e308, 1e308], [1e308, -1e308]]  # sums overflow; the values are finite
+    assert dataclasses.replace(EXAMPLES[m.PathMessage], samples_xy=huge).samples_xy == (
+        (1e308, 1e308),
+        (1e308, -1e308),
+    )
+    seg = {"knots": [0.0, 1.0, math.nan]}
+    with pytest.raises(ValueError, match=r"segments: \[0\]: \['knots'\]: \[2\]: must be finite"):
+        dataclasses.replace(EXAMPLES[m.PathMessage], segments=[seg])
