@@ -265,8 +265,8 @@ class FleetResult:
         """Commands not at mocap_sim by their deadline (late or never sent), of all expected.
 
         Lockstep: lost commands (the wait timed out). Realtime: a command for tick k counts as in
-        time when it arrived before tick k+1 went out; mocap_sim counts the others as lost (its
-        ``deadline_misses`` counter only holds those that did arrive, late).
+        time when it arrived before tick k+1 went out; mocap_sim counts the others as lost (and
+        as ``deadline_misses``; ``late_commands`` are those of them that did arrive, late).
         """
         expected = self.mocap.get("ticks", 0) * max(1, self.robots)
         return self.mocap.get("lost_commands", 0) / expected if expected else math.nan

@@ -125,7 +125,7 @@ def run(ctx: Context) -> Table:
         notes.append(
             f"{n} TB3: {m.get('ticks', 0):.0f} ticks in {result.ticking_s:.1f} s wall, "
             f"lost {m.get('lost_commands', 0):.0f}, of which arrived late "
-            f"{m.get('late_commands', 0):.0f} (mocap_sim's meta/deadline_misses), "
+            f"{m.get('late_commands', 0):.0f}, "
             f"overruns {m.get('overruns', 0):.0f}; {result.load_before} at start"
         )
     notes += [

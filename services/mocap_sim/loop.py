@@ -207,12 +207,13 @@ class MocapSimLoop:
     def stats(self) -> MocapStats:
         counts = self._problems.counts
         lat = np.array(self._latency_ms) if self._latency_ms else np.array([math.nan])
-        lockstep = self._clock == "lockstep"
         return MocapStats(
             ticks=self._ticks,
             lost_commands=self._lost,
             late_commands=self._late,
-            deadline_misses=self._lost if lockstep else self._late,
+            # Every command not here when its tick ended: in lockstep the wait timed out, in
+            # realtime it came late (``late_commands``, counted when it arrives) or never.
+            deadline_misses=self._lost,
             overruns=self._overruns,
             garbage_messages=counts.get("garbage", 0),
             unknown_robot_messages=counts.get("unknown_robot", 0),

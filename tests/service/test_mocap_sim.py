@@ -463,8 +463,9 @@ def test_realtime_paces_ticks_at_wall_rate(tmp_path: Path) -> None:
         assert stats.ticks == 25
         # A lower bound only: pacing sleeps until each deadline, so 24 periods at least.
         assert elapsed >= 24 * DT_NS * 1e-9 - 1e-3
-        assert stats.deadline_misses == stats.late_commands
-        assert stats.lost_commands <= stats.ticks
+        # a miss is any command not in by its deadline: late ones are among them
+        assert stats.deadline_misses == stats.lost_commands <= stats.ticks
+        assert stats.late_commands <= stats.lost_commands
 
 
 def test_a_laikago_at_a_physics_rate_it_cannot_walk_at_fails_fast(tmp_path: Path) -> None:
