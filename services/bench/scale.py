@@ -48,7 +48,10 @@ def gap_err_m(result: FleetResult) -> float:
 
 
 def holds(result: FleetResult) -> bool:
-    return result.miss_fraction() < MAX_MISS and gap_err_m(result) <= MAX_GAP_ERR_M
+    """< 1 % of commands missed and every gap within bound (a line of one has no gap)."""
+    gap = gap_err_m(result)
+    gap_ok = gap <= MAX_GAP_ERR_M or (math.isnan(gap) and result.robots == 1)
+    return result.miss_fraction() < MAX_MISS and gap_ok
 
 
 def _ours(result: FleetResult) -> dict[str, float]:
