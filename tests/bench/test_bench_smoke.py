@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from conga.scenario import parse
-from services.bench import fleet, latency, lease
+from services.bench import fleet, latency, lease, scale
 from services.bench.procstat import ProcSample, window_usage
 from services.bench.profile import summarize
 from services.bench.table import Table, format_table
@@ -194,3 +194,26 @@ def test_latency_stages_split_each_command_at_its_tick_and_reference() -> None:
     assert parts["coordinator"].tolist() == [2.0, 3.0, 3.0]
     assert parts["agent"].tolist() == [3.0, 3.0, 3.0]
     assert parts["total"].tolist() == [6.0, 7.0, 8.0]
+
+
+def _result(robots: int, lost: int, gap_cm: float | None) -> fleet.FleetResult:
+    spacing = {} if gap_cm is None else {"gap_err_min_m": -gap_cm / 100, "gap_err_max_m": 0.0}
+    return fleet.FleetResult(
+        name="synthetic",
+        run_dir=Path("."),
+        returncode=0,
+        wall_s=1.0,
+        load_before="",
+        metrics={"robots": {f"r{i}": {} for i in range(robots)}, "spacing": spacing},
+        mocap={"ticks": 1000.0, "lost_commands": float(lost)},
+        latency_ms=np.zeros(0),
+        tick_wall_ns=np.zeros(0, dtype=np.int64),
+    )
+
+
+def test_a_line_holds_with_few_misses_and_small_gaps_and_one_robot_has_no_gap() -> None:
+    assert scale.holds(_result(1, 5, None))  # 0.5 % missed, no gap to keep
+    assert not scale.holds(_result(1, 20, None))  # 2 % missed
+    assert scale.holds(_result(4, 39, 4.0))
+    assert not scale.holds(_result(4, 39, 6.0))  # a gap 6 cm off
+    assert not scale.holds(_result(4, 39, None))  # followers but no gap figures: unknown
