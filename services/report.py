@@ -383,8 +383,8 @@ def _gap_timeline(rec: RecordingData, spacing_m: float) -> tuple[np.ndarray, np.
         t_ns, gap = rec.series(entity)
         for t, g in zip(t_ns.tolist(), (np.abs(gap - spacing_m) > GAP_TOL_M).tolist(), strict=True):
             bad[t] = bad.get(t, False) or g
-    keys = sorted(bad)
-    return np.array(keys, dtype=float) * NS, np.array([not bad[t] for t in keys], dtype=bool)
+    stamps = sorted(bad)
+    return np.array(stamps, dtype=float) * NS, np.array([not bad[t] for t in stamps], dtype=bool)
 
 
 def _all_stopped_after(rec: RecordingData, kinds: dict[str, str], t0: float) -> float | None:

@@ -1,7 +1,8 @@
 """conga-teleop: the operator. Scripted from the scenario (default) or from the keyboard.
 
-Both modes publish the same TeleopCommand messages on ``keys.teleop`` (source "script" or
-"keyboard"); the loop follows ``Tick`` for simulation time. The script runs until SIGINT / SIGTERM
+Both modes publish the same TeleopCommand messages on ``keys.teleop`` (source "script-<8 hex>" or
+"keyboard-<8 hex>", one per process: seq counts per source); the loop follows ``Tick`` for
+simulation time. The script runs until SIGINT / SIGTERM
 (so a late subscriber still finds it); the keyboard also ends on its quit key (exit 0: the launcher
 then ends the run). close() publishes a "stop" so the fleet halts. A Zenoh publisher with no
 matching subscriber drops what it is given, so commands are held, in order, until one matches.
