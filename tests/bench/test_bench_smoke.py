@@ -57,8 +57,8 @@ def test_quick_latency_pair_is_well_formed(tmp_path: Path) -> None:
     doc = json.loads(out_json.read_text())
     assert {"date", "machine", "mode", "load_at_start", "load_at_end", "wall_s"} <= set(doc)
     assert doc["mode"] == "quick" and doc["failed"] == []
-    (table,) = doc["tables"]
-    assert table["name"] == "latency"
+    table, stages = doc["tables"]  # the comparison, then where the fleet's time goes
+    assert table["name"] == stages["name"] == "latency"
     assert table["columns"][: len(LATENCY_COLUMNS)] == LATENCY_COLUMNS
     paths = [r["path"] for r in table["rows"]]
     assert [p.split()[0] for p in paths] == ["zenoh", "zenoh", "fleet"]
@@ -69,11 +69,21 @@ def test_quick_latency_pair_is_well_formed(tmp_path: Path) -> None:
             assert isinstance(row[col], float) and math.isfinite(row[col]), (col, row)
     assert any("target p50" in n for n in table["notes"])
     assert any("target p99" in n for n in table["notes"])
-    # The printed table is the JSON's: a Markdown table with one line per row.
+    assert [r["stage"].split(":")[0] for r in stages["rows"]] == [
+        "mocap_sim",
+        "coordinator",
+        "agent",
+        "pose stamped -> command (the whole)",
+    ]
+    for row in stages["rows"]:
+        assert row["n"] > 0 and math.isfinite(row["p50 ms"]) and row["p50 ms"] >= 0.0, row
+    # the stages add up to the whole, per sample, so their medians are close to the whole's
+    *parts, whole = stages["rows"]
+    assert sum(r["p50 ms"] for r in parts) == pytest.approx(whole["p50 ms"], rel=0.5)
+    # The printed tables are the JSON's: Markdown tables with one line per row.
     lines = [ln for ln in out.splitlines() if ln.startswith("| ")]
-    assert len(lines) == 1 + len(table["rows"])
-    assert len({ln.count("|") for ln in lines}) == 1
-    assert table["title"] in out
+    assert len(lines) == 2 + len(table["rows"]) + len(stages["rows"])
+    assert table["title"] in out and stages["title"] in out
 
 
 def test_scenario_template_round_trips_through_toml(tmp_path: Path) -> None:
