@@ -4,8 +4,9 @@ The launcher is the zenoh hub of the run: it listens on a free 127.0.0.1 port an
 to it (and listens on its own free port, so gossip links the children directly). Children run in a
 process group of their own (Ctrl-C reaches the launcher, which then stops them in order); each one's
 output goes to ``RUN_DIR/<process>.log``. The run ends when mocap_sim finishes the scenario's duration
-(or on SIGINT/SIGTERM, or when a child crashes): every child gets SIGTERM, then SIGKILL after a grace
-period, always by PID. Then the per-process ``.rrd`` files are merged into ``recording.rrd`` and the
+(or on SIGINT/SIGTERM, or when a child crashes): every child gets SIGTERM (the clock first, then the
+coordinator and teleop, the agents last, each stage waited for), then SIGKILL after a grace period,
+always by PID. Then the per-process ``.rrd`` files are merged into ``recording.rrd`` and the
 report is written.
 """
 
@@ -314,33 +315,46 @@ class Launch:
         return found[-1] if found else None
 
     def _stop_all(self) -> None:
-        # Teleop and mocap first (stop the inputs), agents last so they send their zero commands.
-        order = sorted(self.children, key=lambda c: c.name.startswith("robot_agent"))
-        for child in order:
-            if child.proc is not None and child.proc.poll() is None:
-                child.stopped_by_us = True
-                if child.hung:
-                    child.proc.send_signal(signal.SIGCONT)
-                    child.hung = False
-                child.proc.send_signal(signal.SIGTERM)
+        """SIGTERM in stages, each waited for: the clock (mocap_sim) first, so no tick goes out
+        after the coordinator has left (agents would report a stale reference); then teleop and
+        the coordinator; the agents last. SIGKILL for whatever outlives the shared grace."""
         deadline = time.monotonic() + STOP_GRACE_S
-        for child in order:
-            assert child.proc is not None
-            if child.returncode is not None and child.killed_by_fault:
-                continue
-            try:
-                child.returncode = child.proc.wait(max(0.1, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                log.error("%s did not stop within %.0f s: SIGKILL", child.name, STOP_GRACE_S)
-                child.proc.kill()
-                child.returncode = child.proc.wait()
-            if child.log_file is not None:
-                child.log_file.close()
+        for stage in _stop_stages(self.children):
+            for child in stage:
+                if child.proc is not None and child.proc.poll() is None:
+                    child.stopped_by_us = True
+                    if child.hung:
+                        child.proc.send_signal(signal.SIGCONT)
+                        child.hung = False
+                    child.proc.send_signal(signal.SIGTERM)
+            for child in stage:
+                assert child.proc is not None
+                if child.returncode is not None and child.killed_by_fault:
+                    continue
+                try:
+                    child.returncode = child.proc.wait(max(0.1, deadline - time.monotonic()))
+                except subprocess.TimeoutExpired:
+                    log.error("%s did not stop within %.0f s: SIGKILL", child.name, STOP_GRACE_S)
+                    child.proc.kill()
+                    child.returncode = child.proc.wait()
+                if child.log_file is not None:
+                    child.log_file.close()
 
     def _merge(self) -> None:
         parts = sorted(p for p in self.run_dir.glob("*.rrd") if p.name != "recording.rrd")
         if parts:
             merge_recordings(parts, self.run_dir / "recording.rrd")
+
+
+def _stop_stages(children: list[Child]) -> list[list[Child]]:
+    """The clock, then the other services, then the agents (each list in launch order)."""
+
+    def stage(child: Child) -> int:
+        if child.name == "mocap_sim":
+            return 0
+        return 2 if child.name.startswith("robot_agent") else 1
+
+    return [[c for c in children if stage(c) == k] for k in range(3)]
 
 
 def _label(child: Child) -> str:

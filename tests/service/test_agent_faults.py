@@ -341,6 +341,10 @@ class FakeCoordinator:
         self.last_tick: int | None = None
         self.pubs = {r: session.declare_publisher(keys.reference(fleet, r)) for r in spawn}
         self.sub = session.declare_subscriber(keys.tick(fleet), self._on_tick)
+        # mocap_sim's first tick waits for this token, so the references must already reach
+        # every agent: else tick 0's are dropped, unrouted, and the agents wait this test's
+        # 20 s reference_wait_s for them, as long as mocap_sim's lockstep timeout (a lost command).
+        wait_for(lambda: all(p.matching_status.matching for p in self.pubs.values()))
         self.token = session.liveliness().declare_token(keys.coordinator_alive(fleet))
 
     def _on_tick(self, sample: zenoh.Sample) -> None:  # test code: publishing here is fine
