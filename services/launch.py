@@ -183,7 +183,7 @@ class Launch:
                 continue
             if child.returncode not in (0, None) and child.name not in crashed:
                 crashed.append(child.name)
-        exit_codes = {_label(c): c.returncode for c in self.children}
+        exit_codes = {label(c): c.returncode for c in self.children}
         meta["exit_codes"] = exit_codes
         meta["faults"] = [r.to_json() for r in self._fault_records]
         (self.run_dir / "run.json").write_text(json.dumps(meta, indent=2))
@@ -357,7 +357,7 @@ def _stop_stages(children: list[Child]) -> list[list[Child]]:
     return [[c for c in children if stage(c) == k] for k in range(3)]
 
 
-def _label(child: Child) -> str:
+def label(child: Child) -> str:
     return child.name if child.incarnation == 0 else f"{child.name}-r{child.incarnation}"
 
 

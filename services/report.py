@@ -104,6 +104,11 @@ FELL = "fell"
 """mocap_sim's fault event for a robot that fell over: ``"<robot_id> fell at <t> s ..."``."""
 
 
+def fall_event(robot_id: str, t_s: float) -> str:
+    """The ``fault`` event text mocap_sim logs when a robot falls (what :func:`falls` reads)."""
+    return f"{robot_id} {FELL} at {t_s:.3f} s"
+
+
 def falls(rec: RecordingData, robot_ids: tuple[str, ...]) -> dict[str, float]:
     """Sim time of each robot's fall (mocap_sim logs one event per fall; robots that stood: absent)."""
     out: dict[str, float] = {}
@@ -168,6 +173,7 @@ def compute_metrics(
     events = steering_events(rec)
     stamps, ok = _ok_timeline(series, kinds)
     steering = []
+    tolerances = _settle_tolerances(kinds)
     for k, (t_ev, kind, value) in enumerate(events):
         t_next = events[k + 1][0] if k + 1 < len(events) else None
         settle = settle_time(stamps, ok, t_ev, hold_s=SETTLE_HOLD_S, t_next_event_s=t_next)
@@ -177,7 +183,7 @@ def compute_metrics(
                 "kind": kind,
                 "value": value,
                 "settle_s": settle,
-                "settle_tol": _settle_tolerances(kinds),
+                "settle_tol": tolerances,
             }
         )
     live_min, lost_min = separations(rec, ids)
@@ -466,20 +472,20 @@ def report(run_dir: Path, *, clock: str | None = None) -> dict[str, Any]:
     metrics = compute_metrics(
         rec, scenario, clock or meta.get("clock", scenario.run.clock), meta.get("faults", [])
     )
-    metrics = _json_safe(metrics)
+    metrics = json_safe(metrics)
     (run_dir / "metrics.json").write_text(json.dumps(metrics, indent=2, allow_nan=False))
     plot(rec, scenario, run_dir)
     return metrics
 
 
-def _json_safe(value: Any) -> Any:
+def json_safe(value: Any) -> Any:
     """NaN/inf (e.g. an RMS over an empty window of a run stopped early) become null."""
     if isinstance(value, float):
         return value if math.isfinite(value) else None
     if isinstance(value, dict):
-        return {k: _json_safe(v) for k, v in value.items()}
+        return {k: json_safe(v) for k, v in value.items()}
     if isinstance(value, list | tuple):
-        return [_json_safe(v) for v in value]
+        return [json_safe(v) for v in value]
     return value
 
 

@@ -20,7 +20,7 @@ from conga import sim
 from conga.control import TURTLEBOT3_LIMITS
 from conga.metrics import tracking_errors
 from conga.propagation import PropagationConfig
-from conga.scenario import FAULT_PARAMS, initial_path, parse
+from conga.scenario import initial_path, parse
 from conga.sim import SimConfig, SimRobot, SpeedChange, Stall
 from services.bench import fleet
 from services.bench.context import Context, lockstep
@@ -108,14 +108,12 @@ def _cm(v: float | None) -> float | None:
 def run(ctx: Context) -> Table:
     template = fleet.load_template()
     spacing, v = float(template["fleet"]["spacing_m"]), float(template["fleet"]["speed_mps"])
-    stall_supported = "stall" in FAULT_PARAMS
     names = {(d, mode): f"claim-{i}-{mode}" for i, d in enumerate(DISTURBANCES) for mode in MODES}
     if not ctx.quick:
         jobs = [
             (names[d, mode], _scenario(spec, mode), lockstep(DURATION_S))
             for d, spec in DISTURBANCES.items()
             for mode in MODES
-            if stall_supported or "slow" in spec
         ]
         ctx.many(jobs, batch=len(MODES))  # each disturbance: spatial and time side by side
     rows: list[Row] = []
@@ -142,8 +140,6 @@ def run(ctx: Context) -> Table:
     ]
     if ctx.quick:
         notes.append("quick mode: kinematic prediction only (no PyBullet runs)")
-    elif not stall_supported:
-        notes.append("this tree's mocap_sim has no 'stall' fault: stall rows are kinematic only")
     else:
         first = ctx.runs.get(next(iter(names.values())))
         if first is not None:

@@ -10,6 +10,7 @@ per-process CPU and memory over the ticking window.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -29,7 +30,7 @@ import numpy as np
 
 from conga.telemetry import TelemetryError, read_recording
 from services.bench import fleet_child
-from services.bench.procstat import ProcSample, window_usage
+from services.bench.procstat import MACHINE, ProcSample, window_usage
 from services.bench.table import BenchError, load_text
 
 REPO = Path(__file__).resolve().parents[2]
@@ -49,17 +50,12 @@ def load_template(path: Path = DEMO) -> dict[str, Any]:
         return tomllib.load(f)
 
 
-def with_robots(
-    data: Mapping[str, Any], n: int, *, kind: str = "turtlebot3", law: str | None = None
-) -> dict[str, Any]:
+def with_robots(data: Mapping[str, Any], n: int, *, kind: str = "turtlebot3") -> dict[str, Any]:
     """``data`` with a line of ``n`` robots ``tb0..`` of ``kind`` (the first leads)."""
     out = dict(data)
     robots = []
     for i in range(n):
-        r: dict[str, Any] = {"id": f"tb{i}", "kind": kind}
-        if law is not None:
-            r["law"] = law
-        robots.append(r)
+        robots.append({"id": f"tb{i}", "kind": kind})
     out["robots"] = robots
     return out
 
@@ -201,10 +197,6 @@ def start(work_dir: Path, name: str, scenario: Path, options: FleetOptions) -> F
     )
 
 
-def run(work_dir: Path, name: str, scenario: Path, options: FleetOptions) -> FleetResult:
-    return start(work_dir, name, scenario, options).wait()
-
-
 # --- reading back ---------------------------------------------------------------------------
 
 
@@ -235,8 +227,6 @@ class FleetResult:
     references: dict[str, np.ndarray] = field(default_factory=dict)
     """Per robot, rows (wall arrival ns, tick) of its references at the observer."""
     usage: dict[str, Usage] = field(default_factory=dict)
-
-    exit_codes: dict[str, int | None] = field(default_factory=dict)
     losses: list[str] = field(default_factory=list)
     """Robots the coordinator declared lost (in a run without faults: false losses)."""
 
@@ -246,9 +236,26 @@ class FleetResult:
         return bool(self.metrics) and self.mocap.get("finished", 0.0) == 1.0
 
     @property
-    def killed_at_stop(self) -> list[str]:
-        """Children the launcher had to SIGKILL after the run (they outlived its stop grace)."""
-        return sorted(k for k, v in self.exit_codes.items() if v == -9)
+    def window_ns(self) -> tuple[int, int]:
+        """The ticking window less its first second (start-up transients): where CPU, rates and
+        intervals are measured."""
+        t = self.tick_wall_ns
+        return (int(t[0]) + 1_000_000_000, int(t[-1])) if len(t) >= 2 else (0, 0)
+
+    @property
+    def fleet_cpu_pct(self) -> float:
+        """CPU % (of one core) of the fleet's own processes over the window."""
+        return sum(u.cpu_pct for k, u in self.usage.items() if k != MACHINE)
+
+    @property
+    def speed(self) -> float | None:
+        """Simulated seconds per wall second while ticking (None: the run did not finish)."""
+        sim_s = self.mocap.get("sim_end_s")
+        return sim_s / self.ticking_s if self.ok and sim_s and self.ticking_s else None
+
+    @property
+    def status(self) -> str:
+        return "ok" if self.ok else f"failed (exit {self.returncode}): {self.run_dir}"
 
     @property
     def ticking_s(self) -> float:
@@ -334,8 +341,6 @@ def read_result(handle: FleetHandle, code: int, wall_s: float) -> FleetResult:
     run_dir = handle.run_dir
     metrics_path = run_dir / "metrics.json"
     metrics = json.loads(metrics_path.read_text()) if metrics_path.exists() else {}
-    meta_path = run_dir / "run.json"
-    meta = json.loads(meta_path.read_text()) if meta_path.exists() else {}
     obs_path = run_dir / fleet_child.OBSERVER_FILE
     obs = json.loads(obs_path.read_text()) if obs_path.exists() else {"ticks": [], "commands": {}}
     ticks = sorted(obs["ticks"], key=lambda r: r[1])
@@ -345,10 +350,7 @@ def read_result(handle: FleetHandle, code: int, wall_s: float) -> FleetResult:
     references = {
         rid: np.array(rows, dtype=np.int64) for rid, rows in obs.get("references", {}).items()
     }
-    # CPU over the ticking window, skipping its first second (start-up transients).
-    t0 = float(tick_ns[0]) * 1e-9 + 1.0 if len(tick_ns) else 0.0
-    t1 = float(tick_ns[-1]) * 1e-9 if len(tick_ns) else 0.0
-    return FleetResult(
+    result = FleetResult(
         name=handle.name,
         run_dir=run_dir,
         returncode=code,
@@ -361,10 +363,10 @@ def read_result(handle: FleetHandle, code: int, wall_s: float) -> FleetResult:
         tick_numbers=tick_numbers,
         commands=commands,
         references=references,
-        usage=_usage(run_dir, t0, t1),
-        exit_codes=dict(meta.get("exit_codes", {})),
         losses=_losses(run_dir / "coordinator.log"),
     )
+    t0, t1 = (v * 1e-9 for v in result.window_ns)
+    return dataclasses.replace(result, usage=_usage(run_dir, t0, t1))
 
 
 def require(result: FleetResult) -> FleetResult:

@@ -51,11 +51,6 @@ def profile_file(process: str) -> str:
     return f"profile_{process}.txt"
 
 
-def _label(child: launch.Child) -> str:
-    """The process name a child's log and recording carry (restarts get ``-r<N>``)."""
-    return child.name if child.incarnation == 0 else f"{child.name}-r{child.incarnation}"
-
-
 @dataclass
 class _Observer:
     """Arrival times of ticks and commands; the callbacks only append (decoding comes later)."""
@@ -147,7 +142,7 @@ class BenchLaunch(launch.Launch):
             self._start_observing()
         super().spawn(child)
         if child.proc is not None:
-            self._pids[_label(child)] = child.proc.pid
+            self._pids[launch.label(child)] = child.proc.pid
 
     def _start_observing(self) -> None:
         (port,) = free_ports(1)
@@ -234,8 +229,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ScenarioError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    # On a loaded machine a child's Rerun flush outlasts the launcher's 5 s stop grace and the
-    # child is SIGKILLed with its recording's tail lost; the bench waits longer (this process only).
+    # On a loaded machine a child's Rerun flush can outlast the launcher's stop grace
+    # (launch.STOP_GRACE_S) and the child is SIGKILLed with its recording's tail lost; the bench
+    # waits longer (this process only).
     launch.STOP_GRACE_S = STOP_GRACE_S
     stamp = dt.datetime.now().strftime("%Y%m%d-%H%M%S")
     run = BenchLaunch(

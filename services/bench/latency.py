@@ -14,7 +14,7 @@ import numpy as np
 from services.bench import rate, zenoh_floor
 from services.bench.context import Context
 from services.bench.fleet import FleetResult, require
-from services.bench.table import Row, Table, load_text, percentiles
+from services.bench.table import Row, Table, percentiles
 
 NAME = "latency"
 TARGET_P50_RATIO = 1.5
@@ -93,9 +93,8 @@ def breakdown(result: FleetResult) -> Table:
 
 def run(ctx: Context) -> list[Table]:
     samples = ctx.pick(400, 200)
-    duration_s = ctx.pick(rate.DURATION_S, 5.0)
+    duration_s = rate.duration_s(ctx)
     before = zenoh_floor.measure(samples=samples)
-    load = load_text()
     rt = require(ctx.realtime(ROBOTS, duration_s))
     after = zenoh_floor.measure(samples=samples)
     pingpong = np.concatenate([before.pingpong_ms, after.pingpong_ms])
@@ -122,7 +121,7 @@ def run(ctx: Context) -> list[Table]:
         " us of CPU per message it receives and puts (all its threads, /proc); "
         f"fleet run: {rt.mocap.get('ticks', 0):.0f} ticks, "
         f"{100 * rt.miss_fraction():.1f} % of commands missed their deadline, "
-        f"{100 * rt.overrun_fraction():.1f} % of ticks overran; {load} during the fleet run",
+        f"{100 * rt.overrun_fraction():.1f} % of ticks overran; {rt.load_before} at the fleet run's start",
     ]
     table = Table(
         name=NAME,

@@ -3,7 +3,7 @@
 Kinematic (``conga.sim``, 4 TurtleBot3s at 50 Hz, one lap): a circle of radius 2 m and a
 figure-eight, every robot starting 5 cm to the left of its reference so there is something to
 settle. The real fleet (PyBullet, lockstep): the demo scenario (turns and speed changes), and the
-mixed fleet if its scenario exists. Per row: RMS position error, settle time (every robot within
+mixed fleet. Per row: RMS position error, settle time (every robot within
 2 cm / 0.05 rad for 1 s; for the fleet, the worst steering event), and command effort: RMS of ω
 and the total variation of the commands, sum(|du| + |dω|) per robot per second.
 """
@@ -110,23 +110,20 @@ def run(ctx: Context) -> Table:
         # The paper-law runs are the lockstep benchmark's (the scenarios' default law is paper).
         demo = fleet.with_robots(fleet.load_template(), 4)
         runs = {"tb3": {"paper": tb3_run(ctx)}}
-        jobs = [("laws-tb3-frenet", fleet.with_law(demo, "frenet"), lockstep(TB3_S))]
-        if MIXED.exists():
-            runs["mixed"] = {"paper": mixed_run(ctx)}
-            mixed = fleet.with_law(fleet.load_template(MIXED), "frenet")
-            jobs.append(("laws-mixed-frenet", mixed, lockstep(MIXED_S)))
+        runs["mixed"] = {"paper": mixed_run(ctx)}
+        mixed = fleet.with_law(fleet.load_template(MIXED), "frenet")
+        jobs = [
+            ("laws-tb3-frenet", fleet.with_law(demo, "frenet"), lockstep(TB3_S)),
+            ("laws-mixed-frenet", mixed, lockstep(MIXED_S)),
+        ]
         ctx.many(jobs, batch=len(jobs))
         for kind, what in (
             ("tb3", f"tb3_conga, {TB3_S:.0f} s"),
             ("mixed", f"mixed_conga, {MIXED_S:.0f} s"),
         ):
-            if kind not in runs:
-                continue
             runs[kind]["frenet"] = ctx.runs[f"laws-{kind}-frenet"]
             for law in LAWS:
                 rows.append(fleet_row(f"{what} (PyBullet fleet)", runs[kind][law], law))
-        if not MIXED.exists():
-            notes.append(f"{MIXED.name} not present when this ran: no mixed-fleet rows")
         notes.append(
             "fleet: errors are ground truth vs reference after 2 s; settle = the slowest steering "
             "event (2 cm / 0.05 rad for TB3, 5 cm / 0.1 rad for Laikago, held 1 s)"

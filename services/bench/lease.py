@@ -63,10 +63,10 @@ def row(n_hogs: int, lease_ms: int, result: FleetResult, load_end: str) -> Row:
         "false losses": len(result.losses) if result.ok else None,
         "lost": " ".join(sorted(set(result.losses))) or "-",
         "sim s": sim_s if result.ok else None,
-        "sim s / wall s": sim_s / result.ticking_s if result.ok and result.ticking_s else None,
+        "sim s / wall s": result.speed,
         "machine CPU %": machine.cpu_pct if machine else None,
         "load at end (1 min)": float(load_end.split()[1]),
-        "status": "ok" if result.ok else f"failed (exit {result.returncode}): {result.run_dir}",
+        "status": result.status,
     }
 
 

@@ -11,7 +11,6 @@ import math
 from services.bench import fleet
 from services.bench.context import Context, lockstep
 from services.bench.fleet import FleetResult
-from services.bench.procstat import MACHINE
 from services.bench.table import Row, Table
 
 NAME = "lockstep"
@@ -39,8 +38,7 @@ def per_tick_ms(result: FleetResult) -> tuple[float, float]:
     if ticks < 2 or not math.isfinite(result.ticking_s):
         return math.nan, math.nan
     wall = 1e3 * result.ticking_s / (ticks - 1)
-    cpu_pct = sum(u.cpu_pct for k, u in result.usage.items() if k != MACHINE)
-    return wall, wall * cpu_pct / 100.0
+    return wall, wall * result.fleet_cpu_pct / 100.0
 
 
 def row(label: str, result: FleetResult) -> Row:
@@ -52,22 +50,20 @@ def row(label: str, result: FleetResult) -> Row:
         "robots": result.robots if ok else None,
         "sim s": sim_s if ok else None,
         "wall s (ticking)": result.ticking_s if ok else None,
-        "sim s / wall s": sim_s / result.ticking_s if ok and result.ticking_s else None,
+        "sim s / wall s": result.speed,
         "wall ms/tick": wall_ms if ok else None,
         "CPU ms/tick": cpu_ms if ok else None,
         "lost cmds": result.mocap.get("lost_commands") if ok else None,
-        "status": "ok" if ok else f"failed (exit {result.returncode}): {result.run_dir}",
+        "status": result.status,
     }
 
 
 def run(ctx: Context) -> Table:
-    rows = [row("4 TurtleBot3 (tb3_conga)", tb3_run(ctx))]
-    notes = []
-    if MIXED.exists():
-        rows.append(row("mixed (mixed_conga: 2 TB3 + 2 Laikago)", mixed_run(ctx)))
-    else:
-        notes.append(f"{MIXED.name} not present when this ran: no mixed-fleet row")
-    notes.append(f"{rows[0]['fleet']}: {ctx.runs['ls4'].load_before} at start")
+    rows = [
+        row("4 TurtleBot3 (tb3_conga)", tb3_run(ctx)),
+        row("mixed (mixed_conga: 2 TB3 + 2 Laikago)", mixed_run(ctx)),
+    ]
+    notes = [f"{rows[0]['fleet']}: {ctx.runs['ls4'].load_before} at start"]
     return Table(
         name=NAME,
         title="4. Lockstep speed (simulated seconds per wall second)",

@@ -22,6 +22,13 @@ from services.bench.table import Row, Table, percentiles
 NAME = "rate"
 SIZES = (4, 8)
 DURATION_S = 8.0
+
+
+def duration_s(ctx: Context) -> float:
+    """Length of the shared 4- and 8-robot realtime runs (latency, rate and scale use them)."""
+    return float(ctx.pick(DURATION_S, 5.0))
+
+
 COLUMNS = (
     "robots",
     "process",
@@ -33,12 +40,6 @@ COLUMNS = (
     "interval max ms",
     "missed %",
 )
-
-
-def window_ns(result: FleetResult) -> tuple[int, int]:
-    """The ticking window less its first second (the same window as the CPU figures)."""
-    t = result.tick_wall_ns
-    return (int(t[0]) + 1_000_000_000, int(t[-1])) if len(t) >= 2 else (0, 0)
 
 
 def intervals(arrivals_ns: np.ndarray, window: tuple[int, int]) -> tuple[float, np.ndarray]:
@@ -67,7 +68,7 @@ def _timing(rate: float, dts: np.ndarray) -> Row:
 
 def rows_for(result: FleetResult) -> list[Row]:
     n = result.robots
-    win = window_ns(result)
+    win = result.window_ns
     usage = result.usage
     rows: list[Row] = []
 
@@ -115,11 +116,11 @@ def rows_for(result: FleetResult) -> list[Row]:
 
 
 def run(ctx: Context) -> Table:
-    duration_s = ctx.pick(DURATION_S, 5.0)
+    run_s = duration_s(ctx)
     rows: list[Row] = []
     notes = []
     for n in SIZES:
-        result = require(ctx.realtime(n, duration_s))
+        result = require(ctx.realtime(n, run_s))
         rows += rows_for(result)
         m = result.mocap
         notes.append(

@@ -18,13 +18,13 @@ from typing import Any
 
 import numpy as np
 
-from services.bench import fleet
+from services.bench import fleet, fleet_child
 from services.bench.context import Context, Job, lockstep
 from services.bench.fleet import FleetResult, require
 from services.bench.lockstep import per_tick_ms, tb3_run
 from services.bench.procstat import MACHINE
 from services.bench.profile import summarize
-from services.bench.rate import DURATION_S as RATE_S
+from services.bench.rate import duration_s as rate_duration_s
 from services.bench.table import Row, Table
 
 NAME = "scale"
@@ -79,7 +79,7 @@ def sweep_row(result: FleetResult) -> Row:
         "max gap err cm": 100 * gap_err_m(result),
         "min sep m": result.metrics.get("min_separation_m"),
         "false losses": len(result.losses),
-        "fleet CPU %": sum(_ours(result).values()),
+        "fleet CPU %": result.fleet_cpu_pct,
         "machine CPU %": machine.cpu_pct if machine else None,
         "busiest": f"{name} {cpu:.0f} %",
     }
@@ -89,12 +89,13 @@ def _line(n: int) -> dict[str, Any]:
     return fleet.with_robots(fleet.load_template(), n)
 
 
-def realtime_sweep(ctx: Context) -> tuple[Table, int]:
+def realtime_sweep(ctx: Context) -> Table:
     duration_s = ctx.pick(6.0, 4.0)
     tried: list[FleetResult] = []
     for n in UP:
         # 4 and 8 are the rate benchmark's runs (same name: shared, not run twice)
-        tried.append(require(ctx.realtime(n, RATE_S if n in (4, 8) else duration_s)))
+        run_s = rate_duration_s(ctx) if n in (4, 8) else duration_s
+        tried.append(require(ctx.realtime(n, run_s)))
         if not holds(tried[-1]):
             break
     if not holds(tried[0]):
@@ -112,7 +113,7 @@ def realtime_sweep(ctx: Context) -> tuple[Table, int]:
         f"largest line that holds real time here: {largest} robots"
         + (f"; {failing[0]} fails" if failing else "; every size tried held"),
         f"at {worst.robots}: busiest process {name} at {cpu:.0f} % of a core, our processes "
-        f"{sum(_ours(worst).values()):.0f} %, the machine "
+        f"{worst.fleet_cpu_pct:.0f} %, the machine "
         f"{machine.cpu_pct if machine else math.nan:.0f} % of 200 % (every process on it, other "
         f"engineers' included); {worst.load_before} at start",
         "false losses: robots the coordinator declared lost in a run without faults (an agent "
@@ -125,7 +126,7 @@ def realtime_sweep(ctx: Context) -> tuple[Table, int]:
         rows=[sweep_row(r) for r in sorted(tried, key=lambda r: r.robots)],
         notes=notes,
     )
-    return table, largest
+    return table
 
 
 def cost_row(label: str, result: FleetResult) -> Row:
@@ -133,11 +134,10 @@ def cost_row(label: str, result: FleetResult) -> Row:
     cpu = _ours(result)
     per = {k: wall_ms * v / 100.0 for k, v in cpu.items()}
     agents = [v for k, v in per.items() if k.startswith("robot_agent_")]
-    sim_s = result.mocap.get("sim_end_s", math.nan)
     return {
         "line": label,
         "robots": result.robots,
-        "sim s / wall s": sim_s / result.ticking_s if result.ticking_s else None,
+        "sim s / wall s": result.speed,
         "mocap_sim ms": per.get("mocap_sim"),
         "coordinator ms": per.get("coordinator"),
         "per agent ms": float(np.median(agents)) if agents else None,
@@ -216,7 +216,7 @@ def cost_tables(ctx: Context) -> list[Table]:
 
 
 def run(ctx: Context) -> list[Table]:
-    sweep, _ = realtime_sweep(ctx)
+    sweep = realtime_sweep(ctx)
     return [sweep, *cost_tables(ctx)]
 
 
@@ -224,7 +224,7 @@ def _profile_table(prof: FleetResult, robots: int, profile_s: float) -> Table:
     rows: list[Row] = []
     wall_ms, _ = per_tick_ms(prof)
     for process in PROFILED:
-        path = prof.run_dir / f"profile_{process}.txt"
+        path = prof.run_dir / fleet_child.profile_file(process)
         usage = prof.usage.get(process)
         row: Row = {
             "process": process,

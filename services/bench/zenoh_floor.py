@@ -108,7 +108,6 @@ def echo_main(argv: Sequence[str] | None = None) -> int:
 @dataclass
 class _Chain:
     name: str
-    out_key: str
     back_key: str
     size: int
     publisher: zenoh.Publisher
@@ -181,8 +180,8 @@ def measure(*, samples: int, rate_hz: float = 120.0, rounds: int = 4) -> FloorRe
     try:
         with open_session(BusConfig(listen=(endpoint(hub),))) as session:
             chains = [
-                _Chain("pingpong", pp_out, pp_back, sizes["pose"], _publisher(session, pp_out, "block")),
-                _Chain("chain3", c_out, c_back, sizes["pose"], _publisher(session, c_out, "block")),
+                _Chain("pingpong", pp_back, sizes["pose"], _publisher(session, pp_out, "block")),
+                _Chain("chain3", c_back, sizes["pose"], _publisher(session, c_out, "block")),
             ]  # fmt: skip
             for c in chains:
                 session.declare_subscriber(c.back_key, c.on_back)

@@ -25,6 +25,10 @@ from conga.messages import DecodeError, Message
 
 log = logging.getLogger(__name__)
 
+SMALL_MESSAGE_BYTES = 4096
+"""Largest payload decoded of the small per-tick kinds (pose, odometry, reference, tick,
+command, teleop, fault event: each ~200 bytes); anything bigger on those keys is dropped."""
+
 DEPLOY_DIR = Path(__file__).resolve().parents[2] / "deploy" / "zenoh"
 LOOPBACK = "127.0.0.1"
 MODES = ("peer", "router", "client")

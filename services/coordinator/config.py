@@ -13,7 +13,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field, fields
 from typing import cast
 
-from conga.control import LAIKAGO_LIMITS, TURTLEBOT3_LIMITS, Limits
+from conga.control import LIMITS, Limits
 from conga.pose_filter import FilterConfig
 from conga.propagation import Mode, PropagationConfig
 from conga.replan import Method
@@ -22,8 +22,7 @@ from conga.scenario import Scenario
 # Limits per robot kind: a gap closes no faster than the slowest robot can catch up. Offsets
 # slew at this share of the headroom above V_cmd; the rest lets a robot that fell behind its
 # reference (curves slow a TurtleBot3: its wheel limit) catch up again.
-_LIMITS = {"turtlebot3": TURTLEBOT3_LIMITS, "laikago": LAIKAGO_LIMITS}
-_SPEED_MAX_MPS = {kind: lim.u_max_mps for kind, lim in _LIMITS.items()}
+_SPEED_MAX_MPS = {kind: lim.u_max_mps for kind, lim in LIMITS.items()}
 _SPACING_RATE_MPS = (0.01, 0.1)  # bounds of the rate at which offsets slew to a new spacing
 _HEADROOM_SHARE = 0.7
 # A standing robot's median position (15 poses) scatters by ~0.3 sigma of the mocap noise.
@@ -78,9 +77,11 @@ class CoordinatorConfig:
     """Wall time a (re)starting coordinator waits for the agents' state answers."""
     # --- closing a gap ---
     close_rate_mps: float = 0.08
-    """How fast a gap (a lost robot) closes: while one is open the leader slows so the robots
-    behind it have this much speed above the line (0: it never slows; gaps close with the speed
-    the robots have spare above V_cmd, ~0.03 m/s for TurtleBot3s at 0.18 m/s)."""
+    """How fast a gap (a lost robot) closes: ``from_scenario`` makes the offsets' slew rate
+    (``propagation.spacing_rate_mps``) at least this, and while a gap is open the leader slows so
+    the closing robots have that rate plus ``close_reserve_mps`` above the line. 0: the line never
+    slows; gaps close with the speed the robots have spare above V_cmd (~0.03 m/s for TurtleBot3s
+    at 0.18 m/s)."""
     close_reserve_mps: float = 0.03
     """Speed a closing robot keeps in reserve to catch up its own tracking error."""
     line_accel_mps2: float = 0.1
@@ -162,6 +163,6 @@ class CoordinatorConfig:
             clearance_m=fleet.clearance_m,
             close_rate_mps=fleet.close_rate_mps,
             widen_tol_m=_WIDEN_TOL_M + _WIDEN_NOISE_SHARE * scenario.mocap.noise_std_m,
-            limits={r.robot_id: _LIMITS[r.kind] for r in scenario.robots if r.kind in _LIMITS},
+            limits={r.robot_id: LIMITS[r.kind] for r in scenario.robots if r.kind in LIMITS},
             pose_filter=FilterConfig.for_noise(scenario.mocap.noise_std_m),
         )

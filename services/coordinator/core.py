@@ -17,7 +17,8 @@ the leader's reference; prune segments far behind the tail. Robots out of the li
 alive get a ``hold`` reference at the pose where they left it, so they stay put.
 
 Every line change goes through :meth:`CoordinatorCore.set_order` (references follow the new
-spacing at a bounded rate, :func:`conga.propagation.reorder`) and is logged as a JSON ``roster``
+spacing at a bounded rate, :func:`conga.propagation.reorder`; the one exception is a restart's
+take-over, which installs the stored references as they were) and is logged as a JSON ``roster``
 event ``{"order", "leader", "states", "reason", "robot"}``.
 """
 
@@ -185,7 +186,7 @@ class CoordinatorCore:
         if resume.order and resume.order[0] in resume.references:
             u_lead = resume.references[resume.order[0]].u_mps
             if 0.0 < u_lead < core.v_cmd_mps:
-                core._v_line = u_lead  # it was waiting for a gap: carry on from that speed
+                core._v_line = u_lead  # the line was waiting for a gap: go on from that speed
         core._s_meas = {rid: ref.s_m for rid, ref in resume.references.items()}
         core._order = resume.order
         core._waiting = set(resume.waiting)
@@ -234,12 +235,9 @@ class CoordinatorCore:
         return self._prop
 
     @property
-    def obstacles(self) -> Obstacles:
-        return self._obstacles
-
-    @property
     def dropped(self) -> Mapping[str, int]:
-        """Inputs dropped so far, by reason (unknown_robot, old_pose, old_tick, replan_failed)."""
+        """Inputs dropped so far, by reason (unknown_robot, old_pose, old_tick, old_teleop,
+        replan_failed)."""
         return dict(self._dropped)
 
     @property
@@ -297,11 +295,7 @@ class CoordinatorCore:
         self._joining.discard(robot_id)
         self._waiting.discard(robot_id)
         self._stuck.forget(robot_id)
-        pose = self._meas.get(robot_id)
-        if pose is not None:
-            self._hold_pose[robot_id] = (pose.x_m, pose.y_m, pose.theta_rad)
-            if robot_id not in self._obstacles:
-                self._obstacles.add(robot_id, *self._meas.motion(robot_id))
+        self._park(robot_id, rolling=True)
         log.warning("robot %s lost (%s)", robot_id, reason)
         order = tuple(rid for rid in self._order if rid != robot_id)
         self.set_order(order, mb.RosterChange(reason=reason, robot=robot_id))
@@ -309,12 +303,21 @@ class CoordinatorCore:
     def _back(self, robot_id: str, reason: str) -> None:
         """A lost robot is usable again: it waits (an obstacle, holding still) to join the tail."""
         self._waiting.add(robot_id)
-        pose = self._meas.get(robot_id)
-        if pose is not None:
-            self._hold_pose[robot_id] = (pose.x_m, pose.y_m, pose.theta_rad)
-            if robot_id not in self._obstacles:
-                self._obstacles.add(robot_id, (pose.x_m, pose.y_m))
+        self._park(robot_id)
         self._update_states(mb.RosterChange(reason=reason, robot=robot_id))
+
+    def _park(self, robot_id: str, *, rolling: bool = False) -> None:
+        """A robot out of the line: held where its last pose is, and an obstacle there (a lost
+        one may still be ``rolling``: its capsule runs on along its measured velocity)."""
+        pose = self._meas.get(robot_id)
+        if pose is None:
+            return
+        self._hold_pose[robot_id] = (pose.x_m, pose.y_m, pose.theta_rad)
+        if robot_id not in self._obstacles:
+            if rolling:
+                self._obstacles.add(robot_id, *self._meas.motion(robot_id))
+            else:
+                self._obstacles.add(robot_id, (pose.x_m, pose.y_m))
 
     def _membership(self) -> None:
         events, self._alive_events = self._alive_events, []
@@ -526,6 +529,7 @@ class CoordinatorCore:
             leader=self._order[0] if self._order else "",
             states=self._states,
             spacing_m=self.cfg.propagation.spacing_m,
+            speed_mps=self._speed_mps,
         )
 
     def _due(self, dirty: bool, sent_ns: int | None, now_ns: int) -> bool:
@@ -617,6 +621,7 @@ class CoordinatorCore:
                 text += f" rejected: {exc}"
         elif kind is TeleopKind.SPEED:
             self._speed_mps = cmd.value  # while stopped this is the speed resume restores
+            self._roster_dirty = True  # the roster carries it (what a restart resumes at)
         elif kind is TeleopKind.STOP:
             self._stopped = True
         elif kind is TeleopKind.RESUME:
@@ -628,7 +633,12 @@ class CoordinatorCore:
             self._update_states(mb.RosterChange(reason=str(kind)))
 
     def _turn(self, turn_rad: float) -> None:
-        s_from = self._prop.s_ref_m[0] if self._order else self._path.s_end_m
+        if self._prop.order:
+            s_from = self._prop.s_ref_m[0]
+        elif self._order and self._order[0] in self._s_meas:
+            s_from = self._s_meas[self._order[0]]  # resumed, before its first tick: the stored one
+        else:
+            s_from = self._path.s_end_m
         self._path = extend(
             self._path,
             s_from,
@@ -673,12 +683,8 @@ class CoordinatorCore:
         self._order = order
         self._joining &= set(order)
         for rid in self.cfg.robot_ids:
-            pose = self._meas.get(rid)
-            if rid in order or pose is None:
-                continue
-            self._hold_pose[rid] = (pose.x_m, pose.y_m, pose.theta_rad)
-            if rid not in self._obstacles:
-                self._obstacles.add(rid, (pose.x_m, pose.y_m))
+            if rid not in order:
+                self._park(rid)
         self._update_states(mb.RosterChange(reason=_RESTORED), force=True)
 
     def _handle_obstacles(self, dt_s: float) -> Mapping[str, float]:

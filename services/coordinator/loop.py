@@ -240,16 +240,8 @@ class CoordinatorLoop:
             self._publish_path(out.path, changed=out.path_changed)
         if out.roster is not None:
             self._publish_roster(out.roster)
-        for ref in out.references:
-            tm.log_reference(ref.robot_id, ref.x_m, ref.y_m, ref.theta_rad, ref.s_m)
-        for rid, s_m in out.s_measured_m.items():
-            tm.log_scalar(f"robots/{rid}/s_measured", s_m)
-        for rid, gap_m in out.gaps_m.items():
-            tm.log_gap(rid, gap_m)
-        tm.log_scalar("teleop/v_cmd", out.v_cmd_mps)
-        tm.log_scalar("fleet/v_line", out.v_line_mps)
+        log_tick_output(tm, out)
         for event in out.events:
-            tm.log_event(event.category, event.text)
             log.info("t=%.3f s %s: %s", out.stamp_ns * 1e-9, event.category, event.text)
 
     def _publish_path(self, msg: PathMessage, *, changed: bool) -> None:
@@ -261,6 +253,21 @@ class CoordinatorLoop:
     def _publish_roster(self, msg: Roster) -> None:
         if self._roster_pub is not None:
             self._roster_pub.put(msg.encode())
+
+
+def log_tick_output(tm: Telemetry, out: TickOutput) -> None:
+    """A tick's references, measured s, gaps, speeds and events into the recording (the time
+    set by the caller); shared with the in-process fleet (:mod:`services.mocap_sim.locomotion_fleet`)."""
+    for ref in out.references:
+        tm.log_reference(ref.robot_id, ref.x_m, ref.y_m, ref.theta_rad, ref.s_m)
+    for rid, s_m in out.s_measured_m.items():
+        tm.log_scalar(f"robots/{rid}/s_measured", s_m)
+    for rid, gap_m in out.gaps_m.items():
+        tm.log_gap(rid, gap_m)
+    tm.log_scalar("teleop/v_cmd", out.v_cmd_mps)
+    tm.log_scalar("fleet/v_line", out.v_line_mps)
+    for event in out.events:
+        tm.log_event(event.category, event.text)
 
 
 def build(args: ServiceArgs, session: zenoh.Session, telemetry: Telemetry) -> CoordinatorLoop:

@@ -72,9 +72,6 @@ class Obstacles:
     def __len__(self) -> int:
         return len(self._tracked)
 
-    def get(self, robot_id: str) -> Tracked | None:
-        return self._tracked.get(robot_id)
-
     def add(
         self, robot_id: str, xy: Sequence[float], velocity_xy: Sequence[float] = (0.0, 0.0)
     ) -> Tracked:

@@ -94,7 +94,9 @@ def from_snapshots(
     stopped = False
     if lead is not None and lead.role is Role.LEADER:
         stopped = lead.u_mps < _STOPPED_MPS
-        speed = None if stopped else lead.u_mps
+        # The roster's V_cmd, not the leader's reference speed: that is lower while the line
+        # waits for a gap to close, and taking it would keep the line slow for good.
+        speed = roster.speed_mps if roster is not None else None if stopped else lead.u_mps
     return Resume(
         path=path,
         path_id=newest.path_id,

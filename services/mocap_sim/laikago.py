@@ -176,10 +176,6 @@ class Laikago:
     # -- state ----------------------------------------------------------------------------------
 
     @property
-    def walking(self) -> bool:
-        return self._loco.walking
-
-    @property
     def fallen(self) -> bool:
         """Latched once the trunk dropped or tilted past the spec's thresholds."""
         return self._fallen
@@ -205,10 +201,6 @@ class Laikago:
     def truth_twist(self) -> tuple[float, float]:
         """Ground-truth (v_mps along the heading, omega_radps about world z)."""
         return (self._v_heading_mps, self._yaw_rate_radps)
-
-    def command(self) -> tuple[float, float]:
-        """The twist the controller is tracking now (after the ramp)."""
-        return self._twist
 
     # -- the virtual drive ------------------------------------------------------------------------
 

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -24,14 +23,14 @@ from conga.messages import Pose, Reference, TeleopCommand, TeleopKind, Tick
 from conga.scenario import Scenario, load
 from conga.telemetry import Telemetry, read_recording
 from services.coordinator.core import CoordinatorCore
+from services.coordinator.loop import log_tick_output
+from services.mocap_sim.config import MocapSimConfig
 from services.mocap_sim.noise import NS_PER_S, MocapModel, NoiseConfig
 from services.mocap_sim.robots import SPAWNERS, check_supported, has_fallen, spawn_poses
 from services.mocap_sim.world import World
-from services.report import compute_metrics, format_table
+from services.report import compute_metrics, fall_event, format_table, json_safe
 from services.robot_agent.agent import AgentCore
 from services.robot_agent.config import from_scenario
-
-_SETTLE_S = 0.2  # mocap_sim's settle period before tick 0
 
 
 def run(
@@ -71,7 +70,7 @@ def run(
             body, firmware = SPAWNERS[kind](world, rid, pose)
             world.add(body)
             sims[rid] = (body, firmware)
-        world.step(round(_SETTLE_S * hz))
+        world.step(round(MocapSimConfig().settle_s * hz))  # mocap_sim's settle before tick 0
         for body, firmware in sims.values():
             x, y, th = body.truth()
             firmware.reset_odometry(x_m=x, y_m=y, theta_rad=th)
@@ -85,7 +84,7 @@ def run(
             for rid, (body, _) in sims.items():
                 if rid not in fell and has_fallen(body):
                     fell.add(rid)
-                    tel.log_event("fault", f"{rid} fell at {now_s:.3f} s")
+                    tel.log_event("fault", fall_event(rid, now_s))
             for f in model.step(k, truths):
                 pose = Pose(
                     seq=k,
@@ -105,7 +104,7 @@ def run(
             refs: dict[str, Reference] = {}
             if out is not None:
                 refs = {r.robot_id: r for r in out.references}
-                _log_coordinator(tel, out)
+                log_tick_output(tel, out)
             for rid, (body, firmware) in sims.items():
                 odom = firmware.update_odometry(*body.wheel_angles(), now_s)
                 msg = odom.message(rid, seq=k, stamp_ns=stamp_ns, tick=k)
@@ -130,17 +129,6 @@ def run(
     return metrics
 
 
-def _log_coordinator(tel: Telemetry, out: Any) -> None:
-    for ref in out.references:
-        tel.log_reference(ref.robot_id, ref.x_m, ref.y_m, ref.theta_rad, ref.s_m)
-    for rid, s_m in out.s_measured_m.items():
-        tel.log_scalar(f"robots/{rid}/s_measured", s_m)
-    for rid, gap_m in out.gaps_m.items():
-        tel.log_gap(rid, gap_m)
-    for event in out.events:
-        tel.log_event(event.category, event.text)
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("scenario", type=Path)
@@ -153,20 +141,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     metrics = run(
         scenario, ns.scenario, ns.out / "recording.rrd", law=ns.law, duration_s=ns.duration
     )
-    (ns.out / "metrics.json").write_text(json.dumps(_finite(metrics), indent=2))
+    (ns.out / "metrics.json").write_text(json.dumps(json_safe(metrics), indent=2))
     print(format_table(metrics))
     print(f"real-time factor {metrics['inprocess']['real_time_factor']:.3f}")
     return 0
-
-
-def _finite(value: Any) -> Any:
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    if isinstance(value, dict):
-        return {k: _finite(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_finite(v) for v in value]
-    return value
 
 
 if __name__ == "__main__":

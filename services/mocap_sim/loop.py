@@ -11,9 +11,10 @@ Per tick k (sim time t_k = k * dt, dt = 1 / [mocap] rate_hz), see the shared fle
    for the wall deadline of tick k+1 (a tick whose own work overran its period counts an overrun);
 4. hand each robot's newest command to its firmware, step physics to t_{k+1}, k += 1.
 
-Faults: ``FaultEvent`` mocap_dropout / mocap_delay on ``keys.faults`` take effect at the first tick
-stamped at or after the event (:mod:`.fault_events`), through :meth:`MocapSimLoop.inject_dropout`
-and :meth:`MocapSimLoop.inject_delay`. Bad input: garbage, oversized and other robots' commands,
+Faults: ``FaultEvent`` mocap_dropout / mocap_delay / stall on ``keys.faults`` take effect at the
+first tick stamped at or after the event (:mod:`.fault_events`), through
+:meth:`MocapSimLoop.inject_dropout`, :meth:`MocapSimLoop.inject_delay` and
+:meth:`MocapSimLoop.inject_stall`. Bad input: garbage, oversized and other robots' commands,
 and replays (a command not newer, by (tick, seq), than the robot's last one) are dropped and
 counted, never applied and never counted as answers, late commands or latency samples.
 
@@ -36,7 +37,7 @@ from conga import keys
 from conga.messages import DecodeError, FaultEvent, Pose, Tick, VelocityCommand
 from conga.scenario import CLOCKS, Scenario
 from conga.telemetry import Telemetry
-from services.common.bus import Mailbox, RateLimitedLog, decoding_callback
+from services.common.bus import SMALL_MESSAGE_BYTES, Mailbox, RateLimitedLog, decoding_callback
 from services.mocap_sim import fault_events
 from services.mocap_sim.config import MocapSimConfig
 from services.mocap_sim.firmware import DiffDriveFirmware
@@ -50,6 +51,7 @@ from services.mocap_sim.robots import (
     spawn_poses,
 )
 from services.mocap_sim.world import World
+from services.report import fall_event
 
 log = logging.getLogger(__name__)
 
@@ -57,7 +59,6 @@ PROCESS = "mocap_sim"
 LATENCY_ENTITY = "latency/pose_to_cmd_ms"
 _COMMANDS = "commands"
 _FAULTS = "faults"
-_SMALL_MESSAGE_BYTES = 4096  # a command or fault event is ~200 bytes
 _ALIVE = "alive/"
 _COORDINATOR = "coordinator"
 _KEEP_PUBLISH_TIMES = 64
@@ -330,7 +331,7 @@ class MocapSimLoop:
             session.declare_subscriber(
                 keys.faults(fleet),
                 decoding_callback(
-                    FaultEvent, self._on_fault, self._problems, max_bytes=_SMALL_MESSAGE_BYTES
+                    FaultEvent, self._on_fault, self._problems, max_bytes=SMALL_MESSAGE_BYTES
                 ),
             ),
         ]
@@ -349,7 +350,7 @@ class MocapSimLoop:
         arrival_ns = time.time_ns()
         key = str(sample.key_expr)
         try:
-            cmd = VelocityCommand.decode(sample.payload.to_bytes(), max_bytes=_SMALL_MESSAGE_BYTES)
+            cmd = VelocityCommand.decode(sample.payload.to_bytes(), max_bytes=SMALL_MESSAGE_BYTES)
             robot = keys.robot_from_key(key)
         except (DecodeError, ValueError) as exc:
             self._problems.warning("garbage", "dropped a bad command on %s: %s", key, exc)
@@ -610,7 +611,7 @@ class MocapSimLoop:
             if not sim.fell and has_fallen(sim.body):
                 sim.fell = True
                 log.error("%s fell over at t=%.3f s", rid, now_s)
-                self._telemetry.log_event("fault", f"{rid} fell at {now_s:.3f} s")
+                self._telemetry.log_event("fault", fall_event(rid, now_s))
 
     def _finish(self, end_tick: int) -> None:
         self._finished = True

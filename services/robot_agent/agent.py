@@ -58,7 +58,13 @@ from conga.messages import (
 )
 from conga.pose_filter import XYT, PoseEstimate, PoseTracker
 from conga.telemetry import Telemetry
-from services.common.bus import Mailbox, RateLimitedLog, decoding_callback, in_link_order
+from services.common.bus import (
+    SMALL_MESSAGE_BYTES,
+    Mailbox,
+    RateLimitedLog,
+    decoding_callback,
+    in_link_order,
+)
 from services.robot_agent.config import AgentConfig
 from services.robot_agent.drivers import Driver
 from services.robot_agent.estop import EstopLatch
@@ -69,8 +75,6 @@ log = logging.getLogger(__name__)
 
 NO_INPUT_AGE_MS = 1e9
 """AgentStatus age reported for an input never received (the field must be finite)."""
-SMALL_MESSAGE_BYTES = 4096
-"""Largest pose, reference, tick or teleop payload the agent decodes (they are ~200 bytes)."""
 ROSTER_BYTES = 64 * 1024
 _QUERIES = "queries"
 

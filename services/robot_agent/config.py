@@ -6,11 +6,10 @@ import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from conga.control import LAIKAGO_LIMITS, LAWS, TURTLEBOT3_LIMITS, Gains, Limits
+from conga.control import LAWS, LIMITS, Gains, Limits
 from conga.pose_filter import FilterConfig
 from conga.scenario import Scenario
 
-LIMITS: dict[str, Limits] = {"turtlebot3": TURTLEBOT3_LIMITS, "laikago": LAIKAGO_LIMITS}
 """Velocity limits per robot kind; a kind missing here cannot be driven yet."""
 
 

@@ -16,9 +16,13 @@ import zenoh
 from conga import keys
 from conga.control import Command, Limits, saturate
 from conga.messages import Odometry, Status, VelocityCommand
-from services.common.bus import RateLimitedLog, TickOrder, decoding_callback, in_link_order
-
-_ODOMETRY_BYTES = 4096
+from services.common.bus import (
+    SMALL_MESSAGE_BYTES,
+    RateLimitedLog,
+    TickOrder,
+    decoding_callback,
+    in_link_order,
+)
 
 
 class Driver(Protocol):
@@ -73,7 +77,7 @@ class SimDriver:
         self._sub = session.declare_subscriber(
             keys.odom(fleet, rid),
             in_link_order(
-                decoding_callback(Odometry, self._on_odom, problems, max_bytes=_ODOMETRY_BYTES)
+                decoding_callback(Odometry, self._on_odom, problems, max_bytes=SMALL_MESSAGE_BYTES)
             ),
         )
         self._closed = False

@@ -24,7 +24,13 @@ import zenoh
 from conga import keys
 from conga.messages import TeleopCommand, TeleopKind, Tick
 from conga.telemetry import Telemetry
-from services.common.bus import Mailbox, RateLimitedLog, TickOrder, decoding_callback
+from services.common.bus import (
+    SMALL_MESSAGE_BYTES,
+    Mailbox,
+    RateLimitedLog,
+    TickOrder,
+    decoding_callback,
+)
 from services.common.runner import ServiceArgs, common_parser, run_service
 from services.teleop.keyboard import KeyBindings, KeyboardError, KeyboardReader, KeyboardSource
 from services.teleop.script import Planned, ScriptPlayer, ScriptSource
@@ -32,7 +38,6 @@ from services.teleop.script import Planned, ScriptPlayer, ScriptSource
 log = logging.getLogger(__name__)
 
 PROCESS = "teleop"
-_TICK_BYTES = 4096
 
 
 class Source(Protocol):
@@ -83,7 +88,9 @@ class TeleopLoop:
         self._declared.append(
             self._session.declare_subscriber(
                 keys.tick(self._fleet),
-                decoding_callback(Tick, self._on_tick, self.problems, max_bytes=_TICK_BYTES),
+                decoding_callback(
+                    Tick, self._on_tick, self.problems, max_bytes=SMALL_MESSAGE_BYTES
+                ),
             )
         )
         self._pub = self._session.declare_publisher(keys.teleop(self._fleet))

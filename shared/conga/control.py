@@ -80,6 +80,8 @@ class Limits:
 TURTLEBOT3_LIMITS = Limits(u_max_mps=0.22, omega_max_radps=2.84, wheel_separation_m=0.160)
 # What motion_imitation's MPC trot holds on the simulated Laikago (measured; see the README).
 LAIKAGO_LIMITS = Limits(u_max_mps=1.0, omega_max_radps=2.0)
+LIMITS: dict[str, Limits] = {"turtlebot3": TURTLEBOT3_LIMITS, "laikago": LAIKAGO_LIMITS}
+"""Limits per robot kind."""
 
 
 @dataclass(frozen=True, kw_only=True)

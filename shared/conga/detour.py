@@ -32,7 +32,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 from scipy.interpolate import BSpline, make_interp_spline
 
-from conga.path import FloatArray, Path, PathError, Segment
+from conga.path import FloatArray, Path, PathError, Segment, signed_curvature
 
 _RADIUS_FACTORS = (1.06, 1.15, 1.3)
 _SPREADS_DEG: tuple[tuple[float, ...], ...] = (
@@ -123,16 +123,6 @@ class Detour:
         """Added to every old ``s >= s_end_old_m`` to get the same point on the new path."""
         return self.s_end_new_m - self.s_end_old_m
 
-    def new_s(self, s_old_m: float) -> float:
-        """The new arc length of an old point outside the replaced piece."""
-        if s_old_m <= self.s_start_m:
-            return s_old_m
-        if s_old_m >= self.s_end_old_m:
-            return s_old_m + self.shift_m
-        raise DetourError(
-            f"s={s_old_m} lies in the replaced piece [{self.s_start_m}, {self.s_end_old_m}]"
-        )
-
 
 def min_distance_m(
     path: Path, obstacle: Obstacle, s_lo_m: float, s_hi_m: float, step_m: float = _CHECK_STEP_M
@@ -143,11 +133,16 @@ def min_distance_m(
     return float(np.min(obstacle.distance_m(path.position(np.linspace(lo, hi, n)))))
 
 
+def _check_window_m(obstacle: Obstacle, clearance_m: float) -> float:
+    """How far either side of an obstacle (arc length) the path is checked for clearance."""
+    return clearance_m + obstacle.half_length_m + 0.5
+
+
 def blocks(
     path: Path, obstacle: Obstacle, *, s_obstacle_m: float, clearance_m: float, tol_m: float = 1e-3
 ) -> bool:
     """Whether the path comes closer than ``clearance_m - tol_m`` to the obstacle near its s."""
-    w = clearance_m + obstacle.half_length_m + 0.5
+    w = _check_window_m(obstacle, clearance_m)
     d = min_distance_m(path, obstacle, s_obstacle_m - w, s_obstacle_m + w, step_m=0.005)
     return d < clearance_m - tol_m
 
@@ -188,8 +183,7 @@ def plan_detour(
             f"no room: the detour must start after {s_min_start_m:.3f} and end by {s_b:.3f} "
             f"round an obstacle at s={s_o:.3f} (path {path.s_start_m:.3f}..{path.s_end_m:.3f})"
         )
-    kept = path.truncated(s_a)
-    start = _joint(kept, s_a)
+    start = _joint(path.truncated(s_a), s_a)
     end = _joint(path, s_b)
     at = path.evaluate(s_o)
     t_o = np.array([np.cos(float(at.theta_rad)), np.sin(float(at.theta_rad))])
@@ -197,7 +191,7 @@ def plan_detour(
     mid = obstacle.mid_xy
     x_a, x_b = float((start[0] - mid) @ t_o), float((end[0] - mid) @ t_o)
 
-    best: tuple[float, BSpline, float, int, float] | None = None
+    best: tuple[float, BSpline, float, int] | None = None
     for side in (1, -1):
         for factor in _RADIUS_FACTORS:
             r = factor * clearance_m
@@ -216,16 +210,16 @@ def plan_detour(
                 if clearance < clearance_m or kappa > max_curvature_per_m:
                     continue
                 if best is None or kappa < best[0]:
-                    best = (kappa, spline, u_end, side, clearance)
+                    best = (kappa, spline, u_end, side)
     if best is None:
         raise DetourError(
             f"no detour keeps {clearance_m} m clearance within {max_curvature_per_m} 1/m "
             f"curvature between s={s_a:.3f} and s={s_b:.3f} (obstacle at s={s_o:.3f})"
         )
-    kappa, spline, u_end, side, _ = best
+    kappa, spline, u_end, side = best
     seg = Segment.build(spline, kind="detour", s0_m=s_a, u_lo=0.0, u_hi=u_end)
     new = splice(path, s_a, seg, s_b)
-    w = clearance_m + obstacle.half_length_m + 0.5
+    w = _check_window_m(obstacle, clearance_m)
     clearance = min(min_distance_m(new, o, s_a - w, seg.s1_m + w) for o in (obstacle, *also_clear))
     if clearance < clearance_m:
         raise DetourError(f"spliced path passes {clearance:.3f} m from the obstacle")
@@ -336,7 +330,7 @@ def _score(spline: BSpline, u_end: float, obstacles: Sequence[Obstacle]) -> tupl
     speed = np.hypot(d1[:, 0], d1[:, 1])
     if float(np.min(speed)) < _MIN_SPEED_RATIO:
         return np.inf, 0.0
-    kappa = np.abs(d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0]) / speed**3
+    kappa = np.abs(signed_curvature(d1, d2))
     points = np.asarray(spline(u))
     clearance = min(float(np.min(o.distance_m(points))) for o in obstacles)
     return float(np.max(kappa)), clearance

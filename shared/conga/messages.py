@@ -516,6 +516,9 @@ class Roster(Message):
     leader: OptionalId
     states: Annotated[Mapping[str, RobotState], _states]
     spacing_m: Positive
+    speed_mps: NonNegative
+    """The operator's commanded V_cmd (what a restarted coordinator resumes at; the leader's
+    reference may be slower while the line waits for a gap to close)."""
 
     def _check(self) -> None:
         if len(set(self.order)) != len(self.order):

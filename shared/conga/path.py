@@ -286,7 +286,7 @@ class Path:
     def curvature(self, s: ArrayLike) -> FloatArray:
         """Signed curvature (positive turning left), 1/m."""
         _, d1, d2 = self._derivatives(s)
-        return _signed_curvature(d1, d2)
+        return signed_curvature(d1, d2)
 
     def evaluate(self, s: ArrayLike) -> PathPoint:
         pos, d1, d2 = self._derivatives(s)
@@ -295,7 +295,7 @@ class Path:
             x_m=pos[..., 0],
             y_m=pos[..., 1],
             theta_rad=np.arctan2(d1[..., 1], d1[..., 0]),
-            kappa_per_m=_signed_curvature(d1, d2),
+            kappa_per_m=signed_curvature(d1, d2),
         )
 
     def samples(self, step_m: float = 0.05) -> FloatArray:
@@ -350,7 +350,7 @@ class Path:
             pos, d1, dd = self._derivatives(s)
             speed = np.hypot(d1[:, 0], d1[:, 1])
             t = d1 / speed[:, None]
-            kappa = _signed_curvature(d1, dd)
+            kappa = signed_curvature(d1, dd)
             r = pos - pts
             f = np.sum(r * t, axis=1)
             fp = 1.0 + kappa * (r[:, 1] * t[:, 0] - r[:, 0] * t[:, 1])
@@ -398,7 +398,8 @@ class Path:
         return cls(tuple(Segment.from_dict(d) for d in dicts))
 
 
-def _signed_curvature(d1: FloatArray, d2: FloatArray) -> FloatArray:
+def signed_curvature(d1: FloatArray, d2: FloatArray) -> FloatArray:
+    """Signed curvature (+ left) from first and second derivatives of a planar curve."""
     cross = d1[..., 0] * d2[..., 1] - d1[..., 1] * d2[..., 0]
     speed = np.hypot(d1[..., 0], d1[..., 1])
     out: FloatArray = cross / speed**3

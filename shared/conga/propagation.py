@@ -194,8 +194,8 @@ def propagate(
             cap = meas[i - 1] - cfg.guard_m - cfg.guard_margin_m
             guarded[i] = cap < s_i
             s_new[i] = min(s_i, cap)
-        for i, rid in enumerate(state.order):
-            extra = None if caps_m is None else caps_m.get(rid)
+        for i, rid in enumerate(state.order if caps_m else ()):
+            extra = caps_m.get(rid) if caps_m else None
             if extra is not None and extra < s_new[i]:
                 s_new[i] = float(extra)
                 guarded[i] = True

@@ -63,7 +63,6 @@ def test_quick_latency_pair_is_well_formed(tmp_path: Path) -> None:
     paths = [r["path"] for r in table["rows"]]
     assert [p.split()[0] for p in paths] == ["zenoh", "zenoh", "fleet"]
     for row in table["rows"]:
-        assert set(row) == set(table["columns"])
         assert isinstance(row["n"], int) and row["n"] > 0, row  # something was measured
         for col in ("p50 ms", "p90 ms", "p99 ms", "max ms", "p50 / ping-pong", "p50 / 3-hop"):
             assert isinstance(row[col], float) and math.isfinite(row[col]), (col, row)
@@ -88,7 +87,7 @@ def test_quick_latency_pair_is_well_formed(tmp_path: Path) -> None:
 
 def test_scenario_template_round_trips_through_toml(tmp_path: Path) -> None:
     data = fleet.patched(
-        fleet.with_robots(fleet.load_template(), 6, law="frenet"),
+        fleet.with_law(fleet.with_robots(fleet.load_template(), 6), "frenet"),
         fleet={"propagation": "time"},
         faults={"events": [{"t_s": 3.0, "kind": "stall", "robot": "tb1", "for_s": 3.0}]},
     )

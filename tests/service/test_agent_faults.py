@@ -55,12 +55,6 @@ WALL_LIMIT_S = 60.0  # generous bound on any wait; no test asserts a wall-clock 
 ROBOTS = ("tb0", "tb1")
 
 
-@pytest.fixture(autouse=True)
-def _rerun_analytics_off(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setenv("RERUN_ANALYTICS", "0")
-    monkeypatch.setenv("RERUN_TELEMETRY_ENABLED", "false")
-
-
 def wait_for(done: Callable[[], bool], step: Callable[[], object] | None = None) -> None:
     deadline = time.monotonic() + WALL_LIMIT_S
     while not done():
@@ -239,6 +233,7 @@ def test_a_killed_coordinator_stops_every_robot_at_the_next_tick_and_a_new_one_r
         roster = Roster(
             seq=1, stamp_ns=5 * DT_NS, order=list(ROBOTS), leader="tb0",
             states={"tb0": RobotState.LEADER, "tb1": RobotState.FOLLOWER}, spacing_m=1.0,
+            speed_mps=0.18,
         )  # fmt: skip
         r.bus.put(keys.path(f), path.encode())
         r.bus.put(keys.roster(f), roster.encode())

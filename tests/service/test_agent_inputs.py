@@ -156,7 +156,7 @@ def path_msg(path_id: int, stamp_ns: int) -> PathMessage:
 def roster_msg(stamp_ns: int) -> Roster:
     return Roster(
         seq=0, stamp_ns=stamp_ns, order=[RID], leader=RID, states={RID: RobotState.LEADER},
-        spacing_m=1.0,
+        spacing_m=1.0, speed_mps=0.18,
     )  # fmt: skip
 
 

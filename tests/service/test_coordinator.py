@@ -7,7 +7,7 @@ import itertools
 import math
 import queue
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path as FsPath
 
@@ -450,13 +450,6 @@ def test_time_propagation_mode_is_passed_through() -> None:
 # --- over real zenoh -----------------------------------------------------------------------------
 
 
-@pytest.fixture
-def rerun_off(monkeypatch: pytest.MonkeyPatch) -> Iterator[None]:
-    monkeypatch.setenv("RERUN_ANALYTICS", "0")
-    monkeypatch.setenv("RERUN_TELEMETRY_ENABLED", "false")
-    yield
-
-
 def _wait(predicate: Callable[[], bool], timeout_s: float, what: str) -> None:
     deadline = time.monotonic() + timeout_s
     while not predicate():
@@ -465,7 +458,7 @@ def _wait(predicate: Callable[[], bool], timeout_s: float, what: str) -> None:
         time.sleep(0.01)
 
 
-def test_tick_and_poses_in_reference_out_over_zenoh(tmp_path: FsPath, rerun_off: None) -> None:
+def test_tick_and_poses_in_reference_out_over_zenoh(tmp_path: FsPath) -> None:
     coord_port, test_port = free_ports(2)
     coord_bus = BusConfig(listen=(endpoint(coord_port),))
     test_bus = BusConfig(listen=(endpoint(test_port),), connect=(endpoint(coord_port),))

@@ -70,6 +70,7 @@ from services.coordinator.restore import from_snapshots
 from services.robot_agent.state import AgentSnapshot, replies
 
 IDS = ("tb0", "tb1", "tb2", "tb3")
+_PAPER_LAW = get_law("paper")
 RATE_HZ = 30
 DT_NS = round(1e9 / RATE_HZ)
 DT_S = DT_NS * 1e-9
@@ -177,8 +178,9 @@ class Fleet:
             u_mps=ref.u_mps,
             omega_radps=ref.omega_radps,
         )
-        law = get_law("paper")
-        out = law(pose, rs, GAINS["turtlebot3"], TURTLEBOT3_LIMITS, frame_rad=self.frames[rid])
+        out = _PAPER_LAW(
+            pose, rs, GAINS["turtlebot3"], TURTLEBOT3_LIMITS, frame_rad=self.frames[rid]
+        )
         sent: Command = out.sent
         return sent
 
@@ -583,6 +585,31 @@ def test_restarted_coordinator_after_a_loss_continues_without_a_jump() -> None:
     assert max(d["u_mps"] for d in diffs) <= alpha * cfg.speed_mps + 1e-9
 
 
+def test_restarted_while_the_line_waits_it_resumes_the_commanded_speed_and_takes_a_turn() -> None:
+    # The leader's stored reference runs at the slowed line speed while a gap closes; the
+    # restarted core must resume V_cmd (from the roster), not that speed, and a turn due before
+    # its first tick bends the path from the stored leader reference.
+    sc = scenario()
+    a = CoordinatorCore.from_scenario(sc)
+    fleet = Fleet.start(a)
+    fleet.run(3.0)
+    fleet.kill("tb1")
+    outs = fleet.run(5.0)
+    assert outs[-1].v_line_mps < sc.fleet.speed_mps  # waiting for tb2 and tb3 to close up
+    resume = from_snapshots(snapshots_of(fleet, fleet.outs), sc.robot_ids)
+    assert resume is not None and resume.speed_mps == sc.fleet.speed_mps
+    b = CoordinatorCore.resumed(CoordinatorConfig.from_scenario(sc), resume)
+    assert b.v_cmd_mps == sc.fleet.speed_mps
+    s_lead = resume.references["tb0"].s_m
+    b.on_teleop(TeleopCommand(seq=1, stamp_ns=0, kind=TeleopKind.TURN, value=0.3, source="restart"))
+    for rid in ("tb0", "tb2", "tb3"):
+        b.on_alive(rid, True)
+    out = fleet.step(b)
+    assert out.v_line_mps < sc.fleet.speed_mps  # it goes on waiting, from the stored speed
+    bend = b.path.evaluate(s_lead + b.cfg.bend_m + 0.1)
+    assert float(bend.theta_rad) == pytest.approx(0.3, abs=1e-6)
+
+
 def test_restore_without_a_stored_path_is_a_fresh_start() -> None:
     assert from_snapshots({}, IDS) is None
     core = CoordinatorCore.from_scenario(scenario())
@@ -614,12 +641,6 @@ def test_restore_after_estop_stays_latched_and_a_stopped_line_stays_stopped() ->
 
 
 FLEET = "faulttest"
-
-
-@pytest.fixture
-def rerun_off(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setenv("RERUN_ANALYTICS", "0")
-    monkeypatch.setenv("RERUN_TELEMETRY_ENABLED", "false")
 
 
 def _wait(predicate: Callable[[], bool], timeout_s: float, what: str) -> None:
@@ -672,7 +693,7 @@ class FakeAgents:
             token.undeclare()
 
 
-def test_restart_over_zenoh_and_liveliness_loss(tmp_path: FsPath, rerun_off: None) -> None:
+def test_restart_over_zenoh_and_liveliness_loss(tmp_path: FsPath) -> None:
     coord_port, test_port = free_ports(2)
     sc = scenario()
     got: queue.Queue[Message] = queue.Queue()

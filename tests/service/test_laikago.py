@@ -167,9 +167,7 @@ def test_laikago_start_up_checks(tmp_path: Path, monkeypatch: pytest.MonkeyPatch
         dataclasses.replace(LaikagoSpec(), u_offset_mps=math.nan)
 
 
-def test_a_fall_is_a_reported_failure(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setenv("RERUN_ANALYTICS", "0")
-    monkeypatch.setenv("RERUN_TELEMETRY_ENABLED", "false")
+def test_a_fall_is_a_reported_failure(tmp_path: Path) -> None:
     scenario = tmp_path / "s.toml"
     scenario.write_text(
         '[fleet]\nspacing_m = 1.2\nspeed_mps = 0.3\n[[robots]]\nid = "dog0"\nkind = "laikago"\n'
@@ -184,7 +182,7 @@ def test_a_fall_is_a_reported_failure(tmp_path: Path, monkeypatch: pytest.Monkey
             tel.log_truth(rid, x, 0.0, 0.0)
             tel.log_reference(rid, x, 0.0, 0.0, x + 2.4)
         if k == 15:
-            tel.log_event("fault", "dog1 fell at 1.500 s")  # what mocap_sim's loop logs
+            tel.log_event("fault", report.fall_event("dog1", 1.5))  # what mocap_sim's loop logs
             tel.log_event("fault", "mocap dropout dog0 until 2.000 s")
     tel.close()
     rec = read_recording(rrd)

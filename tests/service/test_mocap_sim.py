@@ -55,12 +55,6 @@ Answer = Callable[[int], tuple[float, float] | None]
 M = TypeVar("M", bound=Message)
 
 
-@pytest.fixture(autouse=True)
-def _rerun_analytics_off(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setenv("RERUN_ANALYTICS", "0")
-    monkeypatch.setenv("RERUN_TELEMETRY_ENABLED", "false")
-
-
 def write_scenario(
     tmp_path: Path, *, duration_s: float, mocap: str = "", clock: str = "lockstep", kind: str = ""
 ) -> Path:

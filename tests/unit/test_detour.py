@@ -72,7 +72,6 @@ def check_detour(old: Path, obstacle: Obstacle, det: Detour, clearance_m: float)
     # 1. clearance along the whole detour and a metre either side, every millimetre
     lo, hi = det.s_start_m - 1.0, det.s_end_new_m + 1.0
     assert min_distance_m(new, obstacle, lo, hi, step_m=0.001) >= clearance_m
-    assert det.min_clearance_m >= clearance_m
     assert not blocks(new, obstacle, s_obstacle_m=0.5 * (lo + hi), clearance_m=clearance_m)
     # 2. G2 at both joints
     pos, head, kappa = entry_limits(old, new, det.s_start_m)
@@ -218,15 +217,6 @@ def test_splice_checks_its_joint() -> None:
     new = splice(old, 3.0, seg, 4.0)  # replacing a straight piece by a straight piece
     s = np.linspace(0.0, 10.0, 101)
     assert np.allclose(new.position(s), old.position(s), atol=1e-12)
-
-
-def test_detour_new_s_maps_points_outside_the_replaced_piece() -> None:
-    old = straight()
-    det = plan_detour(old, Obstacle.point((5.0, 0.0)), s_obstacle_m=5.0, s_min_start_m=4.0)
-    assert det.new_s(3.0) == 3.0
-    assert det.new_s(8.0) == pytest.approx(8.0 + det.shift_m)
-    with pytest.raises(DetourError, match="replaced piece"):
-        det.new_s(5.0)
 
 
 # --- the propagation hooks a detour uses ---------------------------------------------------------

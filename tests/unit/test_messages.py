@@ -74,6 +74,7 @@ def rosters(draw: st.DrawFn) -> m.Roster:
         leader=order[0] if order else "",
         states=draw(st.dictionaries(ids, st.sampled_from(m.RobotState), max_size=6)),
         spacing_m=draw(st.floats(min_value=1e-6, max_value=1e6)),
+        speed_mps=draw(st.floats(min_value=0.0, max_value=1e3)),
     )
 
 
@@ -206,6 +207,7 @@ EXAMPLES: dict[type[m.Message], m.Message] = {
         leader="r0",
         states={"r0": "leader", "r1": "follower", "r2": "lost"},
         spacing_m=0.6,
+        speed_mps=0.18,
     ),
     m.Tick: m.Tick(seq=1, stamp_ns=2, tick=3, dt_ns=20_000_000),
     m.AgentStatus: m.AgentStatus(
@@ -239,7 +241,7 @@ WIRE: dict[str, tuple[type[m.Message], set[str]]] = {
     ),
     "teleop_command": (m.TeleopCommand, {"kind", "value", "source"}),
     "path": (m.PathMessage, {"path_id", "s_start_m", "s_end_m", "segments", "samples_xy"}),
-    "roster": (m.Roster, {"order", "leader", "states", "spacing_m"}),
+    "roster": (m.Roster, {"order", "leader", "states", "spacing_m", "speed_mps"}),
     "tick": (m.Tick, {"tick", "dt_ns"}),
     "agent_status": (
         m.AgentStatus,
@@ -328,7 +330,9 @@ def test_normalisation_to_plain_immutable_values() -> None:
         pose.x_m = 2.0  # type: ignore[misc]
 
     order, states = ["r0", "r1"], {"r0": "leader", "r1": "follower"}
-    roster = m.Roster(seq=0, stamp_ns=0, order=order, leader="r0", states=states, spacing_m=1)
+    roster = m.Roster(
+        seq=0, stamp_ns=0, order=order, leader="r0", states=states, spacing_m=1, speed_mps=0
+    )
     order.append("r2")
     states["r1"] = "lost"
     assert roster.order == ("r0", "r1")
@@ -379,6 +383,7 @@ def test_limits_at_the_edge_still_round_trip() -> None:
         leader="r0",
         states=dict.fromkeys(ids_, "joining"),
         spacing_m=1,
+        speed_mps=1e300,
     )
     assert m.Roster.decode(roster.encode()) == roster
     longest = m.FaultEvent(seq=0, stamp_ns=0, kind="k", robot_id="", detail="é" * 512)
@@ -747,6 +752,9 @@ def test_long_float_lists_are_checked_as_strictly_as_short_ones(
     # else falls back to the checked path, which names the bad item
     with pytest.raises(ValueError, match=message):
         dataclasses.replace(EXAMPLES[m.PathMessage], samples_xy=samples)
+
+
+def test_the_fast_path_takes_huge_finite_values_and_checks_segment_lists_too() -> None:
     huge = [[1e308, 1e308], [1e308, -1e308]]  # sums overflow; the values are finite
     assert dataclasses.replace(EXAMPLES[m.PathMessage], samples_xy=huge).samples_xy == (
         (1e308, 1e308),

@@ -78,6 +78,7 @@ def assert_unchanged_below(old: Path, new: Path, s_from_m: float) -> None:
             [np.nextafter(s_from_m, -np.inf)],
         ]
     )
+    s = s[s < s_from_m]  # linspace over a subnormal range rounds some samples up onto s_from
     assert np.array_equal(old.position(s), new.position(s))
     assert np.array_equal(old.heading(s), new.heading(s))
     assert np.array_equal(old.curvature(s), new.curvature(s))

@@ -21,12 +21,6 @@ RUN_ID = "run-20260101-120000"
 ROBOTS = ("r0", "r1")
 
 
-@pytest.fixture(autouse=True)
-def _rerun_analytics_off(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setenv("RERUN_ANALYTICS", "0")
-    monkeypatch.setenv("RERUN_TELEMETRY_ENABLED", "false")
-
-
 def _stamps(n: int, seed: int) -> np.ndarray:
     """Strictly increasing, irregular stamps around 120 Hz, far from zero."""
     steps = np.random.default_rng(seed).integers(7_000_000, 9_500_000, size=n)
