@@ -213,7 +213,12 @@ plans = st.fixed_dictionaries(
         "how": st.sampled_from(MUTATIONS),
         "field": _INDEX,
         "bad": st.sampled_from([math.nan, math.inf, -math.inf]),
-        "junk": st.one_of(st.text(max_size=5), st.lists(st.integers(), max_size=3), st.none()),
+        # (msgpack packs ints of at most 64 bits: larger ones could not be sent at all)
+        "junk": st.one_of(
+            st.text(max_size=5),
+            st.lists(st.integers(-(2**63), 2**64 - 1), max_size=3),
+            st.none(),
+        ),
         "extra": st.text(min_size=1, max_size=8),
         "robot": st.sampled_from([STRANGER, "ghost-7", "", "a/b", "*", *ROBOTS]),
         "back": st.integers(min_value=OLD_TICKS, max_value=10_000),
