@@ -27,7 +27,7 @@ def _report(ns: argparse.Namespace) -> int:
 
 
 def _router(ns: argparse.Namespace) -> int:
-    from services.common.bus import BusConfig, endpoint, open_session
+    from services.common.zenoh_config import BusConfig, endpoint, open_session
 
     cfg = BusConfig(mode="router", listen=(endpoint(ns.port),), config_file=ns.config)
     stop = threading.Event()
@@ -40,7 +40,7 @@ def _router(ns: argparse.Namespace) -> int:
 
 
 def _sim(ns: argparse.Namespace) -> int:
-    from services.kinematic import run_scenario
+    from services.sim import run_scenario
 
     summary = run_scenario(ns.scenario, duration_s=ns.duration)
     print(json.dumps(summary, indent=2))

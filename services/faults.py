@@ -3,13 +3,14 @@
 Process faults act on the launcher's own children, by PID: ``kill_agent`` (SIGKILL), ``hang_agent``
 (SIGSTOP, then SIGCONT after ``for_s`` of simulation time if given), ``restart_agent`` (SIGKILL, then a
 new agent process for the same robot), ``kill_coordinator`` / ``restart_coordinator``. Localisation
-faults go to mocap_sim as :class:`FaultEvent` messages stamped with the tick they are due at:
+faults go to mocap_sim as :class:`FaultEvent` messages stamped with the time they are due at:
 ``mocap_dropout`` (``robot``, ``for_s``) and ``mocap_delay`` (``ms``, ``for_s``). ``garbage`` publishes
-``count`` malformed messages on one of the fleet's keys (``key`` = pose | odom | reference | cmd_vel |
-status | teleop | tick | path | roster | faults; per-robot keys need ``robot``).
+``count`` malformed messages on one of the fleet's keys (``key`` = odom | cmd_vel | status | frames |
+references | teleop | path | roster | line_status | faults; per-robot keys need ``robot``).
 
-The launcher watches the clock (``Tick``) and runs each event at the first tick at or after its
-``t_s``; with the lockstep clock that is within a tick or two (the launcher does not hold the clock).
+The launcher watches the clock (the frames) and runs each event at the first frame at or after its
+``t_s``; with the lockstep clock that is within a frame or two (the launcher does not hold the
+clock).
 """
 
 from __future__ import annotations
@@ -22,21 +23,21 @@ from typing import Any
 import numpy as np
 
 from conga import keys
-from conga.messages import Pose, TeleopCommand
+from conga.messages import BodyPose, Frame, TeleopCommand
 from conga.scenario import FaultSpec, ScenarioError
 
 PER_ROBOT_KEYS: dict[str, Callable[[str, str], str]] = {
-    "pose": keys.pose,
     "odom": keys.odom,
-    "reference": keys.reference,
     "cmd_vel": keys.command,
     "status": keys.agent_status,
 }
 FLEET_KEYS: dict[str, Callable[[str], str]] = {
+    "frames": keys.frames,
+    "references": keys.references,
     "teleop": keys.teleop,
-    "tick": keys.tick,
     "path": keys.path,
     "roster": keys.roster,
+    "line_status": keys.coordinator_status,
     "faults": keys.faults,
 }
 
@@ -65,9 +66,10 @@ def garbage_payloads(fault: FaultSpec, stamp_ns: int) -> list[bytes]:
     """``count`` bad payloads: random bytes, truncated and wrong-schema messages, NaN fields."""
     rng = np.random.default_rng(int(fault.params.get("seed", 0)))
     count = int(fault.params.get("count", 50))
-    valid = Pose(
-        robot_id=fault.robot_id or "nobody", seq=0, stamp_ns=stamp_ns, x_m=0.0, y_m=0.0,
-        theta_rad=0.0, tick=0, sent_wall_ns=0,
+    body = BodyPose(fault.robot_id or "nobody", 0.5, 0.5, 0.0, True)
+    valid = Frame(
+        seq=0, stamp_ns=stamp_ns, source="fuzz", epoch=0, frame=0, sent_ns=stamp_ns, wall_ns=0,
+        bodies=(body,),
     ).encode()  # fmt: skip
     wrong_schema = TeleopCommand(seq=0, stamp_ns=stamp_ns, kind="stop", value=0.0, source="fuzz")
     samples: list[bytes] = []

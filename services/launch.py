@@ -30,18 +30,18 @@ from types import FrameType
 from typing import IO, Any
 
 from conga import keys
-from conga.messages import DecodeError, FaultEvent, Tick
+from conga.messages import DecodeError, FaultEvent, Frame
 from conga.scenario import CLOCKS, FaultSpec, Scenario, ScenarioError, load
-from conga.telemetry import (
+from services import faults as fault_lib
+from services.common.zenoh_config import BusConfig, endpoint, free_ports, open_session
+from services.report import ReportError, format_table, report
+from services.telemetry import (
     Telemetry,
     TelemetryError,
     merge_recordings,
     start_viewer_server,
     viewer_url,
 )
-from services import faults as fault_lib
-from services.common.bus import BusConfig, endpoint, free_ports, open_session
-from services.report import ReportError, format_table, report
 
 log = logging.getLogger("conga.launch")
 
@@ -83,6 +83,7 @@ class Launch:
     _stop_requested: bool = False
     _sim_ns: int = -1
     _tick_event: threading.Event = field(default_factory=threading.Event)
+    _clock_source: str = "mocap_sim"
     _fault_records: list[fault_lib.FaultRecord] = field(default_factory=list)
     _session: Any = None  # the hub's zenoh session, while the run is up
     _telemetry: Any = None
@@ -165,7 +166,8 @@ class Launch:
         try:
             hub = BusConfig(listen=(endpoint(self.hub_port),))
             with open_session(hub) as session:
-                session.declare_subscriber(keys.tick(self.fleet), self._on_tick)
+                if self.scenario.faults:  # the faults run on the fleet's clock: the frames
+                    session.declare_subscriber(keys.frames(self.fleet), self._on_frame)
                 self._session = session
                 self._telemetry = telemetry
                 for child in list(self.children):
@@ -210,13 +212,14 @@ class Launch:
         log.info("%s: stopping the run", signal.Signals(signum).name)
         self._stop_requested = True
 
-    def _on_tick(self, sample: object) -> None:
+    def _on_frame(self, sample: object) -> None:
         try:
-            tick = Tick.decode(sample.payload.to_bytes())  # type: ignore[attr-defined]
+            frame = Frame.decode(sample.payload.to_bytes())  # type: ignore[attr-defined]
         except DecodeError:
             return
-        self._sim_ns = max(self._sim_ns, tick.stamp_ns)
-        self._tick_event.set()
+        if frame.source == self._clock_source:
+            self._sim_ns = max(self._sim_ns, frame.sent_ns)
+            self._tick_event.set()
 
     def _wait(self) -> list[str]:
         """Until mocap_sim ends the scenario, a child fails, or we are asked to stop."""

@@ -1,7 +1,7 @@
 """Several robot agents in one process: the bench's "fewer processes" experiment.
 
 ``python -m services.bench.agent_host SCENARIO --robot FIRST --robots a,b,c [agent args]`` builds one
-:class:`~services.robot_agent.agent.AgentService` per robot with robot_agent's own factory, on one
+:class:`~services.robot_agent.service.AgentService` per robot with robot_agent's own factory, on one
 zenoh session and one Rerun stream, and steps them from one loop thread. Their mailboxes share one
 condition, so a message for any of them wakes the loop, which then steps each (none blocks). Every
 agent keeps its own subscribers, liveliness token, driver and watchdogs: on the bus the fleet looks
@@ -18,11 +18,11 @@ from collections.abc import Sequence
 
 import zenoh
 
-from conga.telemetry import Telemetry
-from services.common.bus import Mailbox
+from services.common.mailbox import Mailbox
 from services.common.runner import ServiceArgs, run_service
 from services.robot_agent import app as agent_app
-from services.robot_agent.agent import AgentService
+from services.robot_agent.service import AgentService
+from services.telemetry import Telemetry
 
 
 class AgentHost:

@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from conga import sim
-from conga.control import TURTLEBOT3_LIMITS
+from conga.kinds import TURTLEBOT3
 from conga.metrics import tracking_errors
 from conga.propagation import PropagationConfig
 from conga.scenario import initial_path, parse
@@ -63,7 +63,7 @@ def kinematic(disturbance: dict[str, Any], mode: str, spacing_m: float, v_mps: f
     scenario = parse(data, name="claim")
     prop = PropagationConfig(spacing_m=spacing_m, mode=mode)  # type: ignore[arg-type]
     robots = [
-        SimRobot(robot_id=r.robot_id, gains=r.gains, law=r.law, limits=TURTLEBOT3_LIMITS)
+        SimRobot(robot_id=r.robot_id, gains=r.gains, law=r.law, limits=TURTLEBOT3.limits)
         for r in scenario.robots
     ]
     stalls = []

@@ -2,8 +2,8 @@
 
 Three ways to run one tick of the same 4-TurtleBot3 scenario:
 
-* in-process, kinematic: :func:`services.kinematic.run_scenario` (``conga.sim``: projection,
-  propagation, the law, unicycle kinematics; no physics, no Zenoh, no telemetry);
+* in-process, kinematic: :func:`services.sim.run_scenario` (``conga.sim``: the coordinator and
+  agent cores over unicycle kinematics; no physics, no Zenoh, no telemetry);
 * PyBullet only: mocap_sim's world and its 4 TurtleBot3 bodies stepped as mocap_sim steps them
   (physics_hz / rate_hz steps per tick, wheel targets set, truth read), nothing else;
 * the distributed lockstep fleet (the lockstep benchmark's run): 7 processes over Zenoh, PyBullet,
@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from conga.scenario import load
-from services import kinematic
+from services import sim
 from services.bench import fleet, lockstep
 from services.bench.context import Context
 from services.bench.table import Row, Table
@@ -34,7 +34,7 @@ def time_in_process(scenario_path: Path, duration_s: float, repeats: int) -> tup
     walls, cpus = [], []
     for _ in range(repeats):
         t0, c0 = time.perf_counter(), time.process_time()
-        kinematic.run_scenario(scenario_path, duration_s=duration_s)
+        sim.run_scenario(scenario_path, duration_s=duration_s)
         walls.append(time.perf_counter() - t0)
         cpus.append(time.process_time() - c0)
     return float(np.median(walls)), float(np.median(cpus))
@@ -42,8 +42,8 @@ def time_in_process(scenario_path: Path, duration_s: float, repeats: int) -> tup
 
 def time_physics(scenario_path: Path, ticks: int, repeats: int) -> tuple[float, float]:
     """Median (wall, CPU) seconds per tick of stepping mocap_sim's world alone."""
-    from services.mocap_sim.robots import SPAWNERS, spawn_poses
-    from services.mocap_sim.world import World
+    from services.simulation.robots import SPAWNERS, spawn_poses
+    from services.simulation.world import World
 
     scenario = load(scenario_path)
     per_tick = round(scenario.run.physics_hz / scenario.mocap.rate_hz)

@@ -28,10 +28,10 @@ from typing import IO, Any
 
 import numpy as np
 
-from conga.telemetry import TelemetryError, read_recording
 from services.bench import fleet_child
 from services.bench.procstat import MACHINE, ProcSample, window_usage
 from services.bench.table import BenchError, load_text
+from services.telemetry import TelemetryError, read_recording
 
 REPO = Path(__file__).resolve().parents[2]
 SCENARIOS = REPO / "deploy" / "scenarios"

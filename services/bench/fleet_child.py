@@ -4,9 +4,9 @@ It is the ordinary launcher (:class:`services.launch.Launch`, same children, sam
 plus, in this process, three observers that write into the run directory:
 
 * ``bench_procs.json``: CPU time and RSS of every child, sampled from ``/proc`` every 0.5 s;
-* ``bench_observer.json``: the wall arrival time (``time.time_ns``) of every ``Tick`` and every
-  ``VelocityCommand`` on the bus, from one extra zenoh peer that connects to the hub (so agents
-  send every command to one more subscriber than in a plain run);
+* ``bench_observer.json``: the wall arrival time (``time.time_ns``) of every ``Frame``, every
+  ``References`` and every ``VelocityCommand`` on the bus, from one extra zenoh peer that connects
+  to the hub (so every one of those goes to one more subscriber than in a plain run);
 * ``profile_<process>.txt``: py-spy stacks (collapsed "raw" format) of the named children, recorded
   for ``--profile-s`` once the clock has ticked ``--profile-delay-s``.
 
@@ -38,7 +38,7 @@ from conga import keys
 from conga.scenario import ScenarioError, load
 from services import launch
 from services.bench.procstat import Sampler
-from services.common.bus import BusConfig, endpoint, free_ports, open_session
+from services.common.zenoh_config import BusConfig, endpoint, free_ports, open_session
 
 log = logging.getLogger("conga.bench.fleet")
 
@@ -53,7 +53,8 @@ def profile_file(process: str) -> str:
 
 @dataclass
 class _Observer:
-    """Arrival times of ticks and commands; the callbacks only append (decoding comes later)."""
+    """Arrival times of frames ("ticks"), references and commands; the callbacks only append
+    (decoding comes later)."""
 
     ticks: list[tuple[int, bytes]] = field(default_factory=list)
     commands: list[tuple[int, str, bytes]] = field(default_factory=list)
@@ -71,12 +72,12 @@ class _Observer:
         self.references.append((time.time_ns(), str(sample.key_expr), sample.payload.to_bytes()))
 
     def to_json(self) -> dict[str, Any]:
-        from conga.messages import DecodeError, Reference, Tick, VelocityCommand
+        from conga.messages import DecodeError, Frame, References, VelocityCommand
 
         ticks = []
         for t_ns, payload in self.ticks:
             try:
-                ticks.append([t_ns, Tick.decode(payload).tick])
+                ticks.append([t_ns, Frame.decode(payload).frame])
             except DecodeError:
                 continue
         commands: dict[str, list[list[int]]] = {}
@@ -85,15 +86,16 @@ class _Observer:
                 cmd = VelocityCommand.decode(payload)
             except DecodeError:
                 continue
-            row = [t_ns, cmd.tick, cmd.pose_sent_wall_ns]
+            row = [t_ns, cmd.frame, cmd.frame_wall_ns]
             commands.setdefault(keys.robot_from_key(key), []).append(row)
         references: dict[str, list[list[int]]] = {}
-        for t_ns, key, payload in self.references:
+        for t_ns, _key, payload in self.references:
             try:
-                ref = Reference.decode(payload)
+                refs = References.decode(payload)
             except DecodeError:
                 continue
-            references.setdefault(keys.robot_from_key(key), []).append([t_ns, ref.tick])
+            for ref in refs.refs:
+                references.setdefault(ref.robot_id, []).append([t_ns, refs.frame])
         return {"ticks": ticks, "commands": commands, "references": references}
 
 
@@ -149,9 +151,9 @@ class BenchLaunch(launch.Launch):
         cfg = BusConfig(listen=(endpoint(port),), connect=(endpoint(self.hub_port),))
         self._obs_session = open_session(cfg)
         s, obs = self._obs_session, self.observer
-        s.declare_subscriber(keys.tick(self.fleet), obs.on_tick)
+        s.declare_subscriber(keys.frames(self.fleet), obs.on_tick)
         s.declare_subscriber(keys.all_commands(self.fleet), obs.on_command)
-        s.declare_subscriber(keys.all_references(self.fleet), obs.on_reference)
+        s.declare_subscriber(keys.references(self.fleet), obs.on_reference)
         self._sampler = Sampler(pids=lambda: dict(self._pids))
         self._sampler.start()
         if self.profile:

@@ -18,12 +18,12 @@ from conga import sim
 from conga.metrics import rms, settle_time
 from conga.path import Path
 from conga.sim import SimConfig, SimRobot
-from conga.telemetry import TelemetryError, read_recording
 from services.bench import fleet
 from services.bench.context import Context, lockstep
 from services.bench.fleet import FleetResult
 from services.bench.lockstep import MIXED, MIXED_S, TB3_S, mixed_run, tb3_run
 from services.bench.table import Row, Table
+from services.telemetry import TelemetryError, read_recording
 
 NAME = "laws"
 LAWS = ("paper", "frenet")

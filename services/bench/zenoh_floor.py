@@ -34,29 +34,38 @@ import numpy as np
 import zenoh
 
 from conga import keys
-from conga.messages import Pose, Reference, Role, Status, VelocityCommand
+from conga.messages import BodyPose, Frame, References, RobotRef, Role, Status, VelocityCommand
 from services.bench import procstat
 from services.bench.table import BenchError
-from services.common.bus import BusConfig, endpoint, free_ports, in_link_order, open_session
+from services.common.receive import in_link_order
+from services.common.zenoh_config import BusConfig, endpoint, free_ports, open_session
 
 FLEET = "benchfloor"
 _SEQ = struct.Struct("<Q")
 PUBLISHERS = ("block", "express", "default")
 
 
-def message_sizes() -> dict[str, int]:
-    """Encoded sizes of the three messages of the fleet's chain (typical field values)."""
-    stamp, wall = 12_345_678_901, 1_765_632_000_000_000_000
-    pose = Pose(seq=123456, stamp_ns=stamp, robot_id="tb12", x_m=1.2345, y_m=-2.345,
-                theta_rad=0.123, tick=1481, sent_wall_ns=wall)  # fmt: skip
-    ref = Reference(seq=123456, stamp_ns=stamp, robot_id="tb12", tick=1481, s_m=12.345,
-                    x_m=1.2345, y_m=-2.345, theta_rad=0.123, u_mps=0.18, omega_radps=0.01,
-                    kappa_per_m=0.05, index=3, role=Role.FOLLOWER, pose_sent_wall_ns=wall)  # fmt: skip
-    cmd = VelocityCommand(seq=123456, stamp_ns=stamp, robot_id="tb12", tick=1481, u_mps=0.18,
-                          omega_radps=0.01, pose_sent_wall_ns=wall, status=Status.TRACKING)  # fmt: skip
+def message_sizes(robots: int = 4) -> dict[str, int]:
+    """Encoded sizes of the three messages of the fleet's chain (typical field values): a frame
+    of ``robots`` bodies, the references of that many robots, one command."""
+    stamp, wall, epoch = 12_345_678_901, 1_765_632_000_000_000_000, 1_765_632_000_000_000_000
+    ids = [f"tb{i}" for i in range(robots)]
+    bodies = tuple(BodyPose(rid, 1.2345, -2.345, 0.123, True) for rid in ids)
+    frame = Frame(seq=123456, stamp_ns=stamp, source="mocap_sim", epoch=epoch, frame=1481,
+                  sent_ns=stamp, wall_ns=wall, bodies=bodies)  # fmt: skip
+    refs = tuple(
+        RobotRef(rid, i, Role.FOLLOWER, 12.345, 1.2345, -2.345, 0.123, 0.18, 0.01, 0.05, b)
+        for i, (rid, b) in enumerate(zip(ids, bodies, strict=True))
+    )
+    references = References(seq=123456, stamp_ns=stamp, epoch=epoch, frame_source="mocap_sim",
+                            frame_epoch=epoch, frame=1481, frame_sent_ns=stamp, frame_wall_ns=wall,
+                            path_id=3, v_cmd_mps=0.18, v_line_mps=0.18, estop=False, refs=refs)  # fmt: skip
+    cmd = VelocityCommand(seq=123456, stamp_ns=stamp, robot_id="tb12", epoch=epoch,
+                          frame_source="mocap_sim", frame_epoch=epoch, frame=1481, u_mps=0.18,
+                          omega_radps=0.01, frame_wall_ns=wall, status=Status.TRACKING)  # fmt: skip
     return {
-        "pose": len(pose.encode()),
-        "reference": len(ref.encode()),
+        "pose": len(frame.encode()),
+        "reference": len(references.encode()),
         "command": len(cmd.encode()),
     }
 

@@ -25,8 +25,8 @@ import zenoh
 
 from conga.keys import DEFAULT_FLEET
 from conga.scenario import CLOCKS, Scenario, ScenarioError, load
-from conga.telemetry import Telemetry
-from services.common.bus import BusConfig, BusError, open_session
+from services.common.zenoh_config import BusConfig, BusError, open_session
+from services.telemetry import Telemetry
 
 log = logging.getLogger(__name__)
 

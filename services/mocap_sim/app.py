@@ -7,10 +7,10 @@ from collections.abc import Sequence
 
 import zenoh
 
-from conga.telemetry import Telemetry
 from services.common.runner import ServiceArgs, common_parser, run_service
 from services.mocap_sim.config import MocapSimConfig, add_arguments
 from services.mocap_sim.loop import PROCESS, MocapSimLoop
+from services.telemetry import Telemetry
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -10,12 +10,12 @@ import zenoh
 
 from conga.control import LAWS
 from conga.scenario import ScenarioError, load
-from conga.telemetry import Telemetry
-from services.common.bus import RateLimitedLog
+from services.common.mailbox import RateLimitedLog
 from services.common.runner import ServiceArgs, common_parser, run_service
-from services.robot_agent.agent import AgentService
-from services.robot_agent.config import AgentConfig, AgentConfigError, from_scenario
+from services.robot_agent.config import AgentConfigError, ServiceConfig, from_scenario
 from services.robot_agent.drivers import DRIVERS, DriverSettings
+from services.robot_agent.service import AgentService
+from services.telemetry import Telemetry
 
 log = logging.getLogger(__name__)
 
@@ -27,15 +27,22 @@ def build_parser() -> argparse.ArgumentParser:
         "--stale-s",
         type=float,
         default=0.2,
-        help="command zero when the pose or reference is older than this (sim seconds)",
+        help="command zero when the measurement or reference is older than this (frame time)",
     )
     p.add_argument("--law", choices=sorted(LAWS), default=None, help="override the robot's law")
     p.add_argument("--driver", choices=sorted(DRIVERS), default="sim", help="actuator driver")
     p.add_argument(
         "--reference-wait-s",
         type=float,
-        default=0.5,
-        help="wall seconds to wait for a tick's reference before using the latest one",
+        default=None,
+        help="wall seconds to wait for a frame's references before using the newest ones "
+        "(default: 0.5 in lockstep, half a frame period in realtime)",
+    )
+    p.add_argument(
+        "--watchdog-s",
+        type=float,
+        default=0.25,
+        help="wall seconds without frames or references before the robot is sent zero",
     )
     return p
 
@@ -44,22 +51,24 @@ def process_name(ns: argparse.Namespace) -> str:
     return f"robot_agent_{ns.robot}"
 
 
-def config_from(ns: argparse.Namespace) -> AgentConfig:
+def config_from(ns: argparse.Namespace) -> ServiceConfig:
     return from_scenario(
         load(ns.scenario),
         ns.scenario,
         ns.robot,
+        clock=ns.clock,
         stale_s=ns.stale_s,
         law=ns.law,
         reference_wait_s=ns.reference_wait_s,
+        watchdog_s=ns.watchdog_s,
         driver=ns.driver,
     )
 
 
 def make_service(args: ServiceArgs, session: zenoh.Session, telemetry: Telemetry) -> AgentService:
     cfg = config_from(args.extra)
-    problems = RateLimitedLog(logging.getLogger("services.robot_agent.agent"))
-    settings = DriverSettings(fleet=args.fleet, robot_id=cfg.robot_id, limits=cfg.limits)
+    problems = RateLimitedLog(logging.getLogger("services.robot_agent.service"))
+    settings = DriverSettings(fleet=args.fleet, robot_id=cfg.robot_id, limits=cfg.agent.limits)
     driver = DRIVERS[cfg.driver](session, settings, problems)
     return AgentService(
         cfg,

@@ -1,43 +1,42 @@
-"""robot_agent settings: one robot's law, gains, limits, filter and watchdogs (scenario + CLI)."""
+"""robot_agent settings: the agent core's (law, gains, limits, filter, stale-input rule) from the
+scenario, and the service's own (driver, how long to wait for references, the watchdog)."""
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
-from conga.control import LAWS, LIMITS, Gains, Limits
-from conga.pose_filter import FilterConfig
-from conga.scenario import Scenario
+from conga.agent import AgentConfig, AgentConfigError
+from conga.agent.config import from_scenario as agent_config
+from conga.scenario import CLOCKS, Scenario
 
-"""Velocity limits per robot kind; a kind missing here cannot be driven yet."""
+__all__ = ["AgentConfigError", "ServiceConfig", "from_scenario"]
 
-
-class AgentConfigError(ValueError):
-    """A robot agent that cannot run as configured (unknown robot, unsupported kind, bad value)."""
+LOCKSTEP_WAIT_S = 0.5
+"""Lockstep: wall time to wait for a frame's references (the clock waits for every command)."""
+REALTIME_WAIT_SHARE = 0.5
+"""Realtime: wait at most this share of a frame period for a frame's references."""
 
 
 @dataclass(frozen=True, kw_only=True)
-class AgentConfig:
-    robot_id: str
-    kind: str
-    law: str
-    gains: Gains
-    limits: Limits
-    filter: FilterConfig = field(default_factory=FilterConfig)
-    stale_s: float = 0.2
-    """An input older than this (simulation time) makes the agent command zero."""
-    reference_wait_s: float = 0.5
-    """Wall time to wait for the reference of a tick before computing with the latest one."""
-    status_period_s: float = 0.1
-    frame_step_rad: float = math.pi / 4
-    frame_switch_rad: float = math.pi / 3
+class ServiceConfig:
+    agent: AgentConfig
     driver: str = "sim"
+    clock: str = "lockstep"
+    reference_wait_s: float = LOCKSTEP_WAIT_S
+    """Wall time to wait for a frame's references before computing with the newest fresh ones."""
+    watchdog_s: float = 0.25
+    """Wall time without a frame or without references after which the robot is sent zero."""
+    watchdog_repeat_s: float = 0.1
+    """While the watchdog holds, the zero command is repeated this often (a lossy link)."""
+    status_period_s: float = 0.2
+    bounds_m: tuple[float, float, float, float] = (-1.0e4, -1.0e4, 1.0e4, 1.0e4)
 
     def __post_init__(self) -> None:
-        if self.law not in LAWS:
-            raise AgentConfigError(f"law: must be one of {sorted(LAWS)}, got {self.law!r}")
-        for name in ("stale_s", "status_period_s"):
+        if self.clock not in CLOCKS:
+            raise AgentConfigError(f"clock: must be one of {CLOCKS}, got {self.clock!r}")
+        for name in ("watchdog_s", "watchdog_repeat_s", "status_period_s"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise AgentConfigError(f"{name}: must be > 0 and finite, got {value!r}")
@@ -47,8 +46,8 @@ class AgentConfig:
             )
 
     @property
-    def stale_ns(self) -> int:
-        return round(self.stale_s * 1e9)
+    def robot_id(self) -> str:
+        return self.agent.robot_id
 
     @property
     def status_period_ns(self) -> int:
@@ -60,33 +59,27 @@ def from_scenario(
     scenario_path: Path,
     robot_id: str,
     *,
+    clock: str | None = None,
     stale_s: float = 0.2,
     law: str | None = None,
-    reference_wait_s: float = 0.5,
+    reference_wait_s: float | None = None,
+    watchdog_s: float = 0.25,
     driver: str = "sim",
-) -> AgentConfig:
+) -> ServiceConfig:
     """The agent of ``robot_id`` in ``scenario``; raise AgentConfigError a person can act on."""
-    spec = next((r for r in scenario.robots if r.robot_id == robot_id), None)
-    if spec is None:
-        raise AgentConfigError(
-            f"robot id {robot_id!r} is not in {scenario_path.name}; "
-            f"known: {', '.join(scenario.robot_ids)}"
-        )
-    limits = LIMITS.get(spec.kind)
-    if limits is None:
-        raise AgentConfigError(
-            f"robot {robot_id!r} in {scenario_path.name} is a {spec.kind!r}: the robot agent "
-            f"cannot drive that kind yet (no velocity limits for it); supported kinds: "
-            f"{', '.join(sorted(LIMITS))}"
-        )
-    return AgentConfig(
-        robot_id=robot_id,
-        kind=spec.kind,
-        law=spec.law if law is None else law,
-        gains=spec.gains,
-        limits=limits,
-        filter=FilterConfig.for_noise(scenario.mocap.noise_std_m),
-        stale_s=stale_s,
-        reference_wait_s=reference_wait_s,
+    try:
+        agent = agent_config(scenario, robot_id, law=law, stale_s=stale_s)
+    except AgentConfigError as exc:
+        raise AgentConfigError(f"{scenario_path.name}: {exc}") from None
+    clock = clock or scenario.run.clock
+    if reference_wait_s is None:
+        period = 1.0 / scenario.mocap.rate_hz
+        reference_wait_s = LOCKSTEP_WAIT_S if clock == "lockstep" else REALTIME_WAIT_SHARE * period
+    return ServiceConfig(
+        agent=agent,
         driver=driver,
+        clock=clock,
+        reference_wait_s=reference_wait_s,
+        watchdog_s=watchdog_s,
+        bounds_m=scenario.site.bounds_m,
     )

@@ -1,66 +1,79 @@
 """Which inputs the agent uses: replayed, duplicated, foreign and implausible messages stop here.
 
-Zenoh callbacks offer each decoded message; :class:`AgentInputs` keeps it (the loop reads the
-latest from here) or returns why not, for the agent's rate-limited, counted log. Rules, with
-"tick" the simulation clock tick a message belongs to:
+Zenoh callbacks offer each decoded message with its arrival (wall) time; :class:`AgentInputs`
+keeps it (the loop reads the newest from here) or returns why not, for the agent's rate-limited,
+counted log. Rules:
 
-* ``Tick``: newer than the last one used (:class:`~services.common.bus.TickOrder`, which also
-  resynchronises on a run of consecutive older ticks, so a forged future tick cannot stop the clock).
-* ``Pose`` and ``Reference``: this robot's only; a tick newer than the one held. The one held is
-  replaced anyway when its stamp is implausibly far ahead of the clock (more than ``future_ns``),
-  so a forged future message cannot block the real stream either.
-* ``PathMessage``: path id and stamp not older than the held one; ``Roster``: stamp not older. A
-  coordinator that comes back may count from 0 again, so :meth:`AgentInputs.coordinator_back`
-  lifts both guards once. (The agent only stores these two for a restarted coordinator.)
+* ``Frame``: one stream, in order (:data:`conga.freshness.FRAMES`): per source and epoch, a frame
+  number above the last and not implausibly far ahead; a restarted source (new epoch) is followed
+  again once the old stream has been silent a moment. A frame that does not track this robot is
+  still a frame (the clock), the robot is just not seen in it.
+* ``References``: one coordinator's stream (:data:`conga.freshness.MESSAGES`, its epoch and
+  ``seq``); a restarted coordinator is followed once the old one fell silent. References without
+  this robot's reference are not this robot's concern (counted, dropped).
+* ``PathMessage`` and ``Roster`` are only stored (for a restarted coordinator's state query),
+  and only those of the coordinator whose references are followed (same epoch; before the first
+  references, any, until the references say whose), newest first.
 
-Messages are authenticated by nobody: a well-formed forgery of the current tick cannot be told
-apart from the real thing, so these rules stop replays and garbage, not an adversary.
+Messages are authenticated by nobody (issue [4/4] adds that): a well-formed forgery of the current
+frame cannot be told apart from the real thing, so these rules stop replays, garbage and the
+lasting damage of a single absurd message, not an adversary.
 """
 
 from __future__ import annotations
 
 import threading
+from dataclasses import dataclass
 
-from conga.messages import PathMessage, Pose, Reference, Roster, Tick
-from services.common.bus import TickOrder
+from conga.freshness import FRAMES, MESSAGES, StreamOrder, Verdict
+from conga.messages import Frame, PathMessage, References, RobotRef, Roster
 
-UNKNOWN_ROBOT = "unknown_robot"
-OLD_TICK = "old_tick"
+NOT_MINE = "not_mine"
+OTHER_COORDINATOR = "other_coordinator"
 OLD_MESSAGE = "old_message"
 
 
-class AgentInputs:
-    """The latest usable input of each kind, for one robot; thread-safe."""
+@dataclass(frozen=True, kw_only=True)
+class Held:
+    """A message and when it arrived (the caller's wall clock)."""
 
-    def __init__(self, robot_id: str, *, future_ns: int) -> None:
-        if future_ns <= 0:
-            raise ValueError(f"future_ns must be > 0, got {future_ns}")
+    wall_s: float
+
+
+@dataclass(frozen=True, kw_only=True)
+class HeldFrame(Held):
+    frame: Frame
+
+
+@dataclass(frozen=True, kw_only=True)
+class HeldReferences(Held):
+    references: References
+    mine: RobotRef
+
+
+class AgentInputs:
+    """The newest usable input of each kind, for one robot; thread-safe."""
+
+    def __init__(self, robot_id: str) -> None:
         self._robot_id = robot_id
-        self._future_ns = future_ns
         self._lock = threading.Lock()
-        self._order = TickOrder()
-        self._tick: Tick | None = None
-        self._pose: Pose | None = None
-        self._reference: Reference | None = None
+        self._frames = StreamOrder(FRAMES)
+        self._refs = StreamOrder(MESSAGES)
+        self._frame: HeldFrame | None = None
+        self._references: HeldReferences | None = None
         self._path: PathMessage | None = None
         self._roster: Roster | None = None
-        self._path_reset = False
-        self._roster_reset = False
+        self.frames_seen = 0
 
     @property
-    def tick(self) -> Tick | None:
+    def frame(self) -> HeldFrame | None:
         with self._lock:
-            return self._tick
+            return self._frame
 
     @property
-    def pose(self) -> Pose | None:
+    def references(self) -> HeldReferences | None:
         with self._lock:
-            return self._pose
-
-    @property
-    def reference(self) -> Reference | None:
-        with self._lock:
-            return self._reference
+            return self._references
 
     @property
     def path(self) -> PathMessage | None:
@@ -72,67 +85,55 @@ class AgentInputs:
         with self._lock:
             return self._roster
 
-    def offer_tick(self, msg: Tick) -> str | None:
-        """None if ``msg`` is now the clock, else why it was dropped."""
+    def offer_frame(self, msg: Frame, wall_s: float) -> str | None:
+        """None if ``msg`` is now the newest frame, else why it was dropped."""
         with self._lock:
-            if not self._order.accept(msg.tick):
-                return OLD_TICK
-            self._tick = msg
+            verdict = self._frames.offer((msg.source, msg.epoch), msg.frame, msg.stamp_ns, wall_s)
+            if verdict is not Verdict.ACCEPT:
+                return f"frame_{verdict}"
+            self._frame = HeldFrame(frame=msg, wall_s=wall_s)
+            self.frames_seen += 1
             return None
 
-    def offer_pose(self, msg: Pose) -> str | None:
+    def offer_references(self, msg: References, wall_s: float) -> str | None:
         with self._lock:
-            why = self._why_not(msg.robot_id, msg.tick, self._pose)
-            if why is None:
-                self._pose = msg
-            return why
-
-    def offer_reference(self, msg: Reference) -> str | None:
-        with self._lock:
-            why = self._why_not(msg.robot_id, msg.tick, self._reference)
-            if why is None:
-                self._reference = msg
-            return why
+            mine = msg.of(self._robot_id)
+            if mine is None:
+                return NOT_MINE
+            verdict = self._refs.offer(msg.epoch, msg.seq, msg.stamp_ns, wall_s)
+            if verdict is not Verdict.ACCEPT:
+                return f"references_{verdict}"
+            if self._path is not None and self._path.epoch != msg.epoch:
+                self._path = None  # another coordinator's (the old one, or one never followed)
+            if self._roster is not None and self._roster.epoch != msg.epoch:
+                self._roster = None
+            self._references = HeldReferences(references=msg, mine=mine, wall_s=wall_s)
+            return None
 
     def offer_path(self, msg: PathMessage) -> str | None:
         with self._lock:
+            if self._refs.epoch is not None and msg.epoch != self._refs.epoch:
+                return OTHER_COORDINATOR
             held = self._path
             if (
                 held is None
-                or self._path_reset
-                or self._implausible(held.stamp_ns)
-                or (msg.path_id >= held.path_id and msg.stamp_ns >= held.stamp_ns)
+                or held.epoch != msg.epoch
+                or (msg.path_id, msg.seq)
+                > (
+                    held.path_id,
+                    held.seq,
+                )
             ):
-                self._path, self._path_reset = msg, False
+                self._path = msg
                 return None
             return OLD_MESSAGE
 
     def offer_roster(self, msg: Roster) -> str | None:
         with self._lock:
+            if self._refs.epoch is not None and msg.epoch != self._refs.epoch:
+                return OTHER_COORDINATOR
             held = self._roster
-            if (
-                held is None
-                or self._roster_reset
-                or self._implausible(held.stamp_ns)
-                or msg.stamp_ns >= held.stamp_ns
-            ):
-                self._roster, self._roster_reset = msg, False
+            if held is None or held.epoch != msg.epoch or msg.seq > held.seq:
+                self._roster = msg
                 return None
             return OLD_MESSAGE
-
-    def coordinator_back(self) -> None:
-        """A coordinator (re)appeared: accept its next path and roster whatever their numbers."""
-        with self._lock:
-            self._path_reset = self._roster_reset = True
-
-    def _why_not(self, robot_id: str, tick: int, held: Pose | Reference | None) -> str | None:
-        if robot_id != self._robot_id:
-            return UNKNOWN_ROBOT
-        if held is None or tick > held.tick or self._implausible(held.stamp_ns):
-            return None
-        return OLD_TICK
-
-    def _implausible(self, stamp_ns: int) -> bool:
-        """Whether a held message is stamped too far ahead of the clock to be real."""
-        clock = self._tick
-        return clock is not None and stamp_ns > clock.stamp_ns + self._future_ns

@@ -1,12 +1,14 @@
 """conga-teleop: the operator. Scripted from the scenario (default) or from the keyboard.
 
 Both modes publish the same TeleopCommand messages on ``keys.teleop`` (source "script-<8 hex>" or
-"keyboard-<8 hex>", one per process: seq counts per source); the loop follows ``Tick`` for
-simulation time. The script runs until SIGINT / SIGTERM
+"keyboard-<8 hex>", one per process: seq counts per source); the loop takes the fleet's clock (the
+frames' stamps) from the coordinator's CoordinatorStatus, ten times a second: a script step is
+published ahead of its due time and applied at its frame, so the status's pace is enough. The
+script runs until SIGINT / SIGTERM
 (so a late subscriber still finds it); the keyboard also ends on its quit key (exit 0: the launcher
 then ends the run). close() publishes a "stop" so the fleet halts. A Zenoh publisher with no
 matching subscriber drops what it is given, so commands are held, in order, until one matches.
-Bad ticks (garbage, oversized, replayed or duplicated ones) are dropped and counted.
+Bad statuses (garbage, oversized, replayed or far-ahead ones) are dropped and counted.
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ import argparse
 import logging
 import secrets
 import sys
+import time
 from collections import deque
 from collections.abc import Sequence
 from typing import Any, Protocol
@@ -22,17 +25,21 @@ from typing import Any, Protocol
 import zenoh
 
 from conga import keys
-from conga.messages import TeleopCommand, TeleopKind, Tick
-from conga.telemetry import Telemetry
-from services.common.bus import (
-    SMALL_MESSAGE_BYTES,
-    Mailbox,
-    RateLimitedLog,
-    TickOrder,
-    decoding_callback,
-)
+from conga.freshness import MESSAGES, StreamOrder, Verdict
+from conga.kinds import line_speed_limit_mps
+from conga.messages import CoordinatorStatus, TeleopCommand, TeleopKind
+from conga.scenario import Scenario
+from services.common.mailbox import Mailbox, RateLimitedLog
+from services.common.receive import SMALL_MESSAGE_BYTES, decoding_callback
 from services.common.runner import ServiceArgs, common_parser, run_service
-from services.teleop.keyboard import KeyBindings, KeyboardError, KeyboardReader, KeyboardSource
+from services.telemetry import Telemetry
+from services.teleop.keyboard import (
+    MAX_SPEED_MPS,
+    KeyBindings,
+    KeyboardError,
+    KeyboardReader,
+    KeyboardSource,
+)
 from services.teleop.script import Planned, ScriptPlayer, ScriptSource
 
 log = logging.getLogger(__name__)
@@ -55,7 +62,8 @@ class Source(Protocol):
 
 
 class TeleopLoop:
-    """Publishes a source's commands; ``now_ns`` is the latest tick's stamp (None before one)."""
+    """Publishes a source's commands; ``now_ns`` is the fleet clock (None before the first
+    coordinator status)."""
 
     def __init__(
         self,
@@ -72,7 +80,7 @@ class TeleopLoop:
         self._source = source
         self.problems = problems or RateLimitedLog(log)
         self._mail = Mailbox()
-        self._ticks = TickOrder()
+        self._statuses = StreamOrder(MESSAGES)
         self._version = 0
         self._declared: list[Any] = []
         self._pub: Any = None
@@ -87,9 +95,9 @@ class TeleopLoop:
     def start(self) -> None:
         self._declared.append(
             self._session.declare_subscriber(
-                keys.tick(self._fleet),
+                keys.coordinator_status(self._fleet),
                 decoding_callback(
-                    Tick, self._on_tick, self.problems, max_bytes=SMALL_MESSAGE_BYTES
+                    CoordinatorStatus, self._on_status, self.problems, max_bytes=SMALL_MESSAGE_BYTES
                 ),
             )
         )
@@ -97,15 +105,24 @@ class TeleopLoop:
         self._source.start()
         log.info("teleop: %s mode on %s", self._source.name, keys.teleop(self._fleet))
 
-    def _on_tick(self, msg: Tick) -> None:
-        if self._ticks.accept(msg.tick):
-            self._mail.put_latest("tick", msg)
+    def _on_status(self, msg: CoordinatorStatus) -> None:
+        verdict = self._statuses.offer(msg.epoch, msg.seq, msg.stamp_ns, time.monotonic())
+        if verdict is Verdict.ACCEPT:
+            self._mail.put_latest("status", msg)
         else:
-            self.problems.warning("old_tick", "dropped tick %d (not newer)", msg.tick)
+            self.problems.warning(
+                f"status_{verdict}", "dropped a coordinator status (seq %d): %s", msg.seq, verdict
+            )
+
+    @property
+    def status(self) -> CoordinatorStatus | None:
+        """The newest coordinator status (the fleet's clock and line)."""
+        status: CoordinatorStatus | None = self._mail.latest("status")
+        return status
 
     def now_ns(self) -> int | None:
-        tick: Tick | None = self._mail.latest("tick")
-        return None if tick is None else tick.stamp_ns
+        status = self.status
+        return None if status is None else status.stamp_ns
 
     def step(self, timeout_s: float) -> bool:
         if not self._source.waits_for_input:
@@ -172,16 +189,23 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def bindings_from(ns: argparse.Namespace) -> KeyBindings:
-    return KeyBindings(turn_step_rad=ns.turn_step_rad, speed_step_mps=ns.speed_step_mps)
+def bindings_from(ns: argparse.Namespace, scenario: Scenario | None = None) -> KeyBindings:
+    """The keys' steps, and the fastest the keyboard may ask: the line's slowest robot's limit."""
+    top = (
+        MAX_SPEED_MPS if scenario is None else line_speed_limit_mps(r.kind for r in scenario.robots)
+    )
+    return KeyBindings(
+        turn_step_rad=ns.turn_step_rad, speed_step_mps=ns.speed_step_mps, max_speed_mps=top
+    )
 
 
 def make_source(args: ServiceArgs) -> Source:
     ns = args.extra
     if not ns.keyboard:
         return ScriptSource(ScriptPlayer(args.scenario.teleop))
-    speed = min(args.scenario.fleet.speed_mps, bindings_from(ns).max_speed_mps)
-    return KeyboardSource(KeyboardReader(sys.stdin.fileno()), bindings_from(ns), speed)
+    bindings = bindings_from(ns, args.scenario)
+    speed = min(args.scenario.fleet.speed_mps, bindings.max_speed_mps)
+    return KeyboardSource(KeyboardReader(sys.stdin.fileno()), bindings, speed)
 
 
 def make_loop(args: ServiceArgs, session: zenoh.Session, telemetry: Telemetry) -> TeleopLoop:

@@ -18,13 +18,14 @@ from dataclasses import dataclass
 from types import TracebackType
 from typing import Any
 
-from conga.control import TURTLEBOT3_LIMITS
+from conga.kinds import TURTLEBOT3
 from conga.messages import TeleopKind
 from services.teleop.script import Planned
 
 _log = logging.getLogger(__name__)
 
-MAX_SPEED_MPS = TURTLEBOT3_LIMITS.u_max_mps
+MAX_SPEED_MPS = TURTLEBOT3.max_speed_mps
+"""The default cap; a fleet's own is its slowest kind's (:func:`conga.kinds.line_speed_limit_mps`)."""
 
 HELP = """keyboard teleop:
   left / a      turn left  (by --turn-step-rad)

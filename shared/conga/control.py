@@ -16,6 +16,8 @@ wrapped before use (the paper's code breaks at the first 180 deg crossing).
 
 At reference heading 0 both laws have the same linearisation, so the paper's gains carry over.
 
+Per-kind gains (the paper's Table II) and limits are in :mod:`conga.kinds`.
+
 Note the paper's gain naming: ``lambda3`` multiplies ``e1`` in ``u``; ``lambda1`` multiplies ``e2``
 and ``lambda2`` multiplies ``e3`` in ``omega``.
 """
@@ -27,7 +29,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Literal
 
-from conga.geometry import rotate, wrap
+from conga.geometry import Pose2D, rotate, wrap
 
 LawName = Literal["paper", "frenet"]
 
@@ -49,14 +51,6 @@ class Gains:
                 raise ControlError(f"gain {name} must be positive and finite, got {v}")
 
 
-# Paper Table II.
-GAINS: dict[str, Gains] = {
-    "turtlebot3": Gains(lambda1=4.5, lambda2=7.5, lambda3=2.5),
-    "laikago": Gains(lambda1=4.5, lambda2=1.5, lambda3=2.5),
-    "mixed": Gains(lambda1=5.0, lambda2=1.0, lambda3=1.5),
-}
-
-
 @dataclass(frozen=True, kw_only=True)
 class Limits:
     """Velocity limits; with ``wheel_separation_m`` also the differential-drive wheel-speed diamond."""
@@ -75,20 +69,6 @@ class Limits:
             raise ControlError(
                 f"wheel_separation_m must be positive, got {self.wheel_separation_m}"
             )
-
-
-TURTLEBOT3_LIMITS = Limits(u_max_mps=0.22, omega_max_radps=2.84, wheel_separation_m=0.160)
-# What motion_imitation's MPC trot holds on the simulated Laikago (measured; see the README).
-LAIKAGO_LIMITS = Limits(u_max_mps=1.0, omega_max_radps=2.0)
-LIMITS: dict[str, Limits] = {"turtlebot3": TURTLEBOT3_LIMITS, "laikago": LAIKAGO_LIMITS}
-"""Limits per robot kind."""
-
-
-@dataclass(frozen=True, kw_only=True)
-class Pose2D:
-    x_m: float
-    y_m: float
-    theta_rad: float
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -4,33 +4,39 @@ All keys live under ``conga/<fleet>/``. Fleet and robot ids match :data:`ID_PATT
 one key chunk with no wildcard or separator in it. No other module may contain a key literal: build
 keys with these functions and parse them with :func:`robot_from_key`.
 
-Wiring table (keys below ``conga/<fleet>/``; "tick" = once per lockstep simulation tick, whose rate
-the scenario sets; message types from :mod:`conga.messages`):
+Wiring table (keys below ``conga/<fleet>/``; "frame" = once per localisation frame, at the
+localisation system's rate, e.g. 120 Hz for optical motion capture; N robots; message types from
+:mod:`conga.messages`):
 
-===========================  ===========  =========================  =========  ===============
-key                          publisher    subscribers                rate       message
-===========================  ===========  =========================  =========  ===============
-``clock/tick``               mocap_sim    all services               tick       Tick
-``mocap/<robot>/pose``       mocap_sim    coordinator, robot_agent   tick       Pose
-``truth/<robot>/pose``       mocap_sim    telemetry / report only    tick       Pose
-``robot/<robot>/odom``       mocap_sim    robot_agent, telemetry     tick       Odometry
-``robot/<robot>/reference``  coordinator  robot_agent <robot>        per pose   Reference
-``robot/<robot>/cmd_vel``    robot_agent  mocap_sim (actuator)       per pose   VelocityCommand
-``robot/<robot>/status``     robot_agent  coordinator, telemetry     ~10 Hz     AgentStatus
-``robot/<robot>/state``      robot_agent  coordinator (restart)      queryable  (see below)
-``teleop/cmd``               teleop       coordinator, robot_agent   on input   TeleopCommand
-``path``                     coordinator  all (display, restart)     on replan  PathMessage
-``roster``                   coordinator  all                        on change  Roster
-``faults``                   injector     mocap_sim, the recording   on event   FaultEvent
-``alive/agent/<robot>``      robot_agent  coordinator, mocap_sim     token      (none)
-``alive/coordinator``        coordinator  mocap_sim, robot_agent     token      (none)
-===========================  ===========  =========================  =========  ===============
+==========================  ================  =========================  ===========  =================
+key                         publisher         subscribers                rate         message
+==========================  ================  =========================  ===========  =================
+``loc/frames``              localisation      coordinator, robot_agent   frame        Frame
+                            (mocap_sim or
+                            the bridge)
+``line/references``         coordinator       robot_agent (all)          frame        References
+``robot/<robot>/cmd_vel``   robot_agent       mocap_sim (sim driver)     frame        VelocityCommand
+``robot/<robot>/odom``      simulated base    robot_agent <robot>,       frame        Odometry
+                            (mocap_sim)       coordinator (UWB filter)
+``robot/<robot>/status``    robot_agent       coordinator, tools         5 Hz         AgentStatus
+``robot/<robot>/state``     robot_agent       coordinator (restart)      queryable    (see below)
+``line/status``             coordinator       teleop, launcher, tools    10 Hz        CoordinatorStatus
+``line/path``               coordinator       robot_agent (restart)      on change,   PathMessage
+                                                                         1 Hz
+``line/roster``             coordinator       robot_agent (restart)      on change,   Roster
+                                                                         1 Hz
+``teleop/cmd``              teleop            coordinator, robot_agent   on input     TeleopCommand
+``faults``                  fault injector    mocap_sim, the recording   on event     FaultEvent
+``alive/agent/<robot>``     robot_agent       coordinator, mocap_sim     token        (none)
+``alive/coordinator``       coordinator       mocap_sim, robot_agent     token        (none)
+==========================  ================  =========================  ===========  =================
 
-The truth key carries simulated ground truth for the recording and the report; controllers must
-never subscribe to it. ``alive/agent/<robot>`` is a liveliness token, not a publication: the
-coordinator watches :func:`all_alive` to notice agents joining and leaving. ``robot/<robot>/state``
-is a queryable, not a publication: each agent answers it with its AgentStatus, last Reference,
-PathMessage and Roster (the contract is in ``services/robot_agent/state.py``).
+Per frame the bus carries at most 2N + 2 publications: the frame, the references, N commands and
+(simulated bases only) N odometry messages; status, path and roster come at their own low rates.
+A real robot's commands and odometry travel on its ROS 2 topics instead (issue [2/4]); ground
+truth never travels: mocap_sim records it in its own recording. ``alive/...`` keys are liveliness
+tokens, not publications; ``robot/<robot>/state`` is a queryable answered with the agent's
+AgentStatus, last References, PathMessage and Roster (the contract: :mod:`conga.agent_state`).
 """
 
 from __future__ import annotations
@@ -49,10 +55,7 @@ _ROBOT = "{robot}"
 
 # Per-robot key templates below conga/<fleet>/; robot_from_key inverts exactly these.
 _PER_ROBOT = {
-    "pose": "mocap/{robot}/pose",
-    "truth": "truth/{robot}/pose",
     "odom": "robot/{robot}/odom",
-    "reference": "robot/{robot}/reference",
     "command": "robot/{robot}/cmd_vel",
     "agent_status": "robot/{robot}/status",
     "agent_alive": "alive/agent/{robot}",
@@ -84,24 +87,9 @@ def _robot_wildcard(name: str, fleet: str) -> str:
     return _fleet_key(fleet, _PER_ROBOT[name].replace(_ROBOT, "*"))
 
 
-def pose(fleet: str, robot: str) -> str:
-    """Mocap / UWB pose measurement of one robot."""
-    return _robot_key("pose", fleet, robot)
-
-
-def truth(fleet: str, robot: str) -> str:
-    """Simulated ground-truth pose of one robot (recording and report only)."""
-    return _robot_key("truth", fleet, robot)
-
-
 def odom(fleet: str, robot: str) -> str:
     """Wheel odometry of one robot."""
     return _robot_key("odom", fleet, robot)
-
-
-def reference(fleet: str, robot: str) -> str:
-    """Reference state the coordinator computed for one robot."""
-    return _robot_key("reference", fleet, robot)
 
 
 def command(fleet: str, robot: str) -> str:
@@ -125,7 +113,7 @@ def agent_state(fleet: str, robot: str) -> str:
 
 
 def coordinator_alive(fleet: str) -> str:
-    """Liveliness token key of the coordinator (mocap_sim waits for it before tick 0)."""
+    """Liveliness token key of the coordinator (mocap_sim waits for it before frame 0)."""
     return _fleet_key(fleet, "alive/coordinator")
 
 
@@ -135,18 +123,33 @@ def teleop(fleet: str) -> str:
 
 
 def path(fleet: str) -> str:
-    """The shared path, republished on every re-plan."""
-    return _fleet_key(fleet, "path")
+    """The shared path, republished on every re-plan and once a second."""
+    return _fleet_key(fleet, "line/path")
 
 
 def roster(fleet: str) -> str:
     """Line order and robot states."""
-    return _fleet_key(fleet, "roster")
+    return _fleet_key(fleet, "line/roster")
 
 
-def tick(fleet: str) -> str:
-    """Lockstep simulation clock."""
-    return _fleet_key(fleet, "clock/tick")
+def frames(fleet: str) -> str:
+    """Localisation frames: the fleet's clock."""
+    return _fleet_key(fleet, "loc/frames")
+
+
+def references(fleet: str) -> str:
+    """Every robot's reference, one message per frame."""
+    return _fleet_key(fleet, "line/references")
+
+
+def coordinator_status(fleet: str) -> str:
+    """The coordinator's state and clock, for operators and tools."""
+    return _fleet_key(fleet, "line/status")
+
+
+def line(fleet: str) -> str:
+    """Wildcard over everything the coordinator publishes (references, status, path, roster)."""
+    return _fleet_key(fleet, "line/**")
 
 
 def faults(fleet: str) -> str:
@@ -154,24 +157,9 @@ def faults(fleet: str) -> str:
     return _fleet_key(fleet, "faults")
 
 
-def all_poses(fleet: str) -> str:
-    """Wildcard over :func:`pose` for every robot."""
-    return _robot_wildcard("pose", fleet)
-
-
-def all_truth(fleet: str) -> str:
-    """Wildcard over :func:`truth` for every robot."""
-    return _robot_wildcard("truth", fleet)
-
-
 def all_odom(fleet: str) -> str:
     """Wildcard over :func:`odom` for every robot."""
     return _robot_wildcard("odom", fleet)
-
-
-def all_references(fleet: str) -> str:
-    """Wildcard over :func:`reference` for every robot."""
-    return _robot_wildcard("reference", fleet)
 
 
 def all_commands(fleet: str) -> str:
@@ -195,7 +183,7 @@ def all_agent_state(fleet: str) -> str:
 
 
 def everything(fleet: str) -> str:
-    """Every key of one fleet (for a recorder)."""
+    """Every key of one fleet (for a recorder or an observer)."""
     return _fleet_key(fleet, "**")
 
 

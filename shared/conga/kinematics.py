@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import math
 
-from conga.control import Command, Pose2D
-from conga.geometry import wrap
+from conga.control import Command
+from conga.geometry import Pose2D, wrap
 
 
 def unicycle_step(pose: Pose2D, cmd: Command, dt_s: float) -> Pose2D:

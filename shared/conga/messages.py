@@ -1,56 +1,48 @@
-"""Every wire schema of Robot Conga: frozen dataclasses encoded as msgpack maps.
+"""Every wire schema of Robot Conga: typed msgspec structs encoded as msgpack maps.
 
-An encoded message is the map ``{"v": SCHEMA_VERSION, "t": <TAG>, <field>: <value>, ...}``. Every
-message carries ``seq`` (per-publisher counter) and ``stamp_ns`` (nanoseconds of the clock it was
-measured on: simulation time in this project).
+An encoded message is the map ``{"t": <TAG>, "v": SCHEMA_VERSION, <field>: <value>, ...}``. Every
+message carries ``seq`` (per-publisher counter) and ``stamp_ns``: nanoseconds of the clock the
+message's data was measured on. That clock is the localisation's: simulation time under mocap_sim,
+the localisation host's UNIX time on a real site; services never compare it with their own wall
+clock (they use ``wall_ns`` fields, or arrival times, for that).
 
-Validation is table-driven: each field's annotation is an ``Annotated`` alias whose metadata is
-its checker, and ``__post_init__`` runs them all, so a message that exists is valid. A checker also
-normalises: ints become floats in float fields, sequences become tuples, mappings become dict
-copies, enum strings become :class:`~enum.StrEnum` members. Constructing an invalid message raises
-ValueError naming the field; ``decode`` of any bytes returns a valid message or raises
-:class:`DecodeError`.
+Validation happens on decode, from the annotations: types, ids, enum values, list lengths, and
+physical plausibility (every number finite and within bounds: positions within
+:data:`MAX_POSITION_M`, headings within ±π, speeds within a few times the fastest robot kind's
+limit). ``decode`` of any bytes returns a valid message or raises :class:`DecodeError` naming the
+field. Constructing a message in Python does not validate (senders are this project's code);
+:func:`checked` does, for tests and for values that came from elsewhere.
+
+Order and freshness: each stream has a source (a ``source`` id, or the publisher's robot or
+role), an ``epoch`` (a number the publisher picks anew every time it starts, so a restarted source
+is told apart from a replay) and a counter (``frame``, ``seq``); :mod:`conga.freshness` keeps them.
 """
 
 from __future__ import annotations
 
-import dataclasses
-import itertools
 import math
-import numbers
-import reprlib
-from collections.abc import Callable, Iterable, Mapping, Sequence
 from enum import StrEnum
-from typing import Annotated, Any, ClassVar, Self, get_type_hints
+from typing import Annotated, Any, ClassVar, Literal, Self, TypeVar
 
-import msgpack
+import msgspec
 
-from conga.keys import ID_PATTERN, is_valid_id
+from conga.keys import ID_PATTERN
+from conga.kinds import MAX_SPEED_MPS, MAX_TURN_RATE_RADPS
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION: Literal[2] = 2
 MAX_MESSAGE_BYTES = 1 << 20
-MAX_TEXT_BYTES = 1024
-"""Longest str anywhere in a message, in UTF-8 bytes."""
+MAX_TEXT_CHARS = 1024
+"""Longest free text (a fault event's detail)."""
 MAX_ROBOTS = 256
 MAX_SEGMENTS = 4096
-MAX_SEGMENT_KEYS = 64
 MAX_SAMPLES = 20_000
-"""Longest list anywhere in a message (samples_xy rows, segment value lists)."""
-_COUNT_END = 2**63
-_INT64_MIN = -(2**63)
-
-# Unpacking limits match the constructor limits, so every valid message decodes.
-_UNPACK_OPTIONS: dict[str, Any] = {
-    "raw": False,
-    "strict_map_key": True,
-    "use_list": False,
-    "max_str_len": MAX_TEXT_BYTES,
-    "max_bin_len": 0,
-    "max_ext_len": 0,
-    "max_array_len": MAX_SAMPLES,
-    "max_map_len": MAX_ROBOTS,
-}
-_UNPACK_ERRORS = (ValueError, TypeError, OverflowError, RecursionError, msgpack.UnpackException)
+"""Longest list anywhere in a message (display samples, spline knots)."""
+MAX_POSITION_M = 10_000.0
+"""No site is larger: a position beyond this is not a measurement."""
+MAX_ARC_M = 1.0e7
+MAX_CURVATURE_PER_M = 1000.0
+MAX_AGE_MS = 1.0e12
+MAX_INT = 2**63 - 1
 
 
 class DecodeError(ValueError):
@@ -90,275 +82,33 @@ class RobotState(StrEnum):
     HOLD = "hold"
 
 
-Checker = Callable[[Any], Any]
+Id = Annotated[str, msgspec.Meta(pattern=f"^{ID_PATTERN}$")]
+OptionalId = Annotated[str, msgspec.Meta(pattern=r"^[A-Za-z0-9_-]{0,32}$")]
+Text = Annotated[str, msgspec.Meta(max_length=MAX_TEXT_CHARS)]
+Count = Annotated[int, msgspec.Meta(ge=0, le=MAX_INT)]
+Position = Annotated[float, msgspec.Meta(ge=-MAX_POSITION_M, le=MAX_POSITION_M)]
+Angle = Annotated[float, msgspec.Meta(ge=-math.pi, le=math.pi)]
+Speed = Annotated[float, msgspec.Meta(ge=-MAX_SPEED_MPS, le=MAX_SPEED_MPS)]
+ForwardSpeed = Annotated[float, msgspec.Meta(ge=0.0, le=MAX_SPEED_MPS)]
+TurnRate = Annotated[float, msgspec.Meta(ge=-MAX_TURN_RATE_RADPS, le=MAX_TURN_RATE_RADPS)]
+ArcLength = Annotated[float, msgspec.Meta(ge=-MAX_ARC_M, le=MAX_ARC_M)]
+Curvature = Annotated[float, msgspec.Meta(ge=-MAX_CURVATURE_PER_M, le=MAX_CURVATURE_PER_M)]
+Spacing = Annotated[float, msgspec.Meta(gt=0.0, le=100.0)]
+AgeMs = Annotated[float, msgspec.Meta(ge=0.0, le=MAX_AGE_MS)]
+SignedMs = Annotated[float, msgspec.Meta(ge=-MAX_AGE_MS, le=MAX_AGE_MS)]
+Real = Annotated[float, msgspec.Meta(ge=-MAX_ARC_M, le=MAX_ARC_M)]
 
 
-def _show(value: object) -> str:
-    return f"{type(value).__name__} {reprlib.repr(value)}"
-
-
-def _count(value: object) -> int:
-    if type(value) is int and 0 <= value < _COUNT_END:
-        return value  # the common case, without the ABC checks (hot: every message field)
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
-        raise ValueError(f"expected an int, got {_show(value)}")
-    if not 0 <= int(value) < _COUNT_END:
-        raise ValueError(f"must be in [0, 2**63), got {int(value)}")
-    return int(value)
-
-
-def _positive_count(value: object) -> int:
-    if (count := _count(value)) == 0:
-        raise ValueError("must be > 0, got 0")
-    return count
-
-
-def _real(value: object) -> float:
-    if type(value) is float and math.isfinite(value):
-        return value  # the common case, without the ABC checks (hot: every message field)
-    if isinstance(value, bool) or not isinstance(value, numbers.Real):
-        raise ValueError(f"expected a float, got {_show(value)}")
-    try:
-        result = float(value)
-    except OverflowError:
-        result = math.inf
-    if not math.isfinite(result):
-        raise ValueError(f"must be finite, got {_show(value)}")
-    return result
-
-
-def _non_negative(value: object) -> float:
-    if (result := _real(value)) < 0.0:
-        raise ValueError(f"must be >= 0, got {result!r}")
-    return result
-
-
-def _positive(value: object) -> float:
-    if (result := _real(value)) <= 0.0:
-        raise ValueError(f"must be > 0, got {result!r}")
-    return result
-
-
-def _text(value: object) -> str:
-    if not isinstance(value, str):
-        raise ValueError(f"expected a str, got {_show(value)}")
-    try:
-        size = len(value.encode("utf-8"))
-    except UnicodeEncodeError:
-        raise ValueError(f"not encodable as UTF-8: {_show(value)}") from None
-    if size > MAX_TEXT_BYTES:
-        raise ValueError(f"longer than {MAX_TEXT_BYTES} UTF-8 bytes: {_show(value)}")
-    return str(value)
-
-
-_SEEN_IDS: set[str] = set()  # ids already matched (a fleet has a handful; bounded below)
-_SEEN_IDS_MAX = 4096
-
-
-def _id(value: object) -> str:
-    if type(value) is str and value in _SEEN_IDS:
-        return value
-    if not is_valid_id(value):
-        raise ValueError(f"expected an id matching {ID_PATTERN}, got {_show(value)}")
-    if type(value) is str and len(_SEEN_IDS) < _SEEN_IDS_MAX:
-        _SEEN_IDS.add(value)
-    return str(value)
-
-
-def _optional_id(value: object) -> str:
-    return "" if isinstance(value, str) and value == "" else _id(value)
-
-
-def _enum(kind: type[StrEnum]) -> Checker:
-    def check(value: object) -> StrEnum:
-        if isinstance(value, str) and value in kind._value2member_map_:
-            return kind(value)
-        raise ValueError(f"expected one of {[m.value for m in kind]}, got {_show(value)}")
-
-    return check
-
-
-def _items(value: object, limit: int) -> tuple[Any, ...]:
-    """The items of a list-like value (list, tuple, numpy array...), at most ``limit`` of them."""
-    if isinstance(value, str | bytes | bytearray | Mapping | set | frozenset) or not isinstance(
-        value, Iterable
-    ):
-        raise ValueError(f"expected a list, got {_show(value)}")
-    try:
-        items = tuple(itertools.islice(value, limit + 1))
-    except TypeError as exc:  # e.g. a 0-d numpy array
-        raise ValueError(f"expected a list, got {_show(value)}") from exc
-    if len(items) > limit:
-        raise ValueError(f"more than {limit} items")
-    return items
-
-
-def _each(check: Checker, items: Iterable[Any]) -> tuple[Any, ...]:
-    out = []
-    for i, item in enumerate(items):
-        try:
-            out.append(check(item))
-        except ValueError as exc:
-            raise ValueError(f"[{i}]: {exc}") from None
-    return tuple(out)
-
-
-def _id_list(value: object) -> tuple[str, ...]:
-    return _each(_id, _items(value, MAX_ROBOTS))
-
-
-def _states(value: object) -> dict[str, RobotState]:
-    if not isinstance(value, Mapping):
-        raise ValueError(f"expected a map, got {_show(value)}")
-    if len(value) > MAX_ROBOTS:
-        raise ValueError(f"more than {MAX_ROBOTS} entries")
-    check_state = _enum(RobotState)
-    out = {}
-    for key, state in value.items():
-        try:
-            out[_id(key)] = check_state(state)
-        except ValueError as exc:
-            raise ValueError(f"[{key!r}]: {exc}") from None
-    return out
-
-
-def _xy(value: object) -> tuple[float, float]:
-    row = _each(_real, _items(value, 2))
-    if len(row) != 2:
-        raise ValueError(f"expected [x, y], got {len(row)} values")
-    return row[0], row[1]
-
-
-def _samples(value: object) -> tuple[tuple[float, float], ...]:
-    fast = _plain_pairs(value)
-    return fast if fast is not None else _each(_xy, _items(value, MAX_SAMPLES))
-
-
-def _float_or_floats(value: object) -> float | tuple[float, ...]:
-    if isinstance(value, numbers.Real):
-        return _real(value)
-    fast = _plain_floats(value)
-    return fast if fast is not None else _each(_real, _items(value, MAX_SAMPLES))
-
-
-# Fast paths for the long lists of a path (thousands of numbers, validated by every agent on every
-# path message): plain lists of finite floats pass in one sweep; anything else (ints, numpy
-# scalars, a bad value) takes the checked path, which names what is wrong.
-
-
-def _plain_floats(value: object) -> tuple[float, ...] | None:
-    if not isinstance(value, list | tuple) or len(value) > MAX_SAMPLES:
-        return None
-    items = tuple(value)
-    # sum() propagates inf and nan (and may overflow: then the checked path decides)
-    if all(type(v) is float for v in items) and math.isfinite(sum(items)):
-        return items
-    return None
-
-
-def _plain_pairs(value: object) -> tuple[tuple[float, float], ...] | None:
-    if not isinstance(value, list | tuple) or len(value) > MAX_SAMPLES:
-        return None
-    out: list[tuple[float, float]] = []
-    for p in value:
-        if not isinstance(p, list | tuple) or len(p) != 2:
-            return None
-        x, y = p
-        if type(x) is not float or type(y) is not float:
-            return None
-        out.append((x, y))
-    total = sum(x + y for x, y in out)
-    return tuple(out) if math.isfinite(total) else None
-
-
-def _segment_value(value: object) -> str | int | float | tuple[float | tuple[float, ...], ...]:
-    """A str, an int64, a finite float, or a list of floats / of lists of floats."""
-    if isinstance(value, str):
-        return _text(value)
-    if isinstance(value, numbers.Integral) and not isinstance(value, bool):
-        if not _INT64_MIN <= int(value) < _COUNT_END:
-            raise ValueError(f"int out of int64 range: {int(value)}")
-        return int(value)
-    if isinstance(value, numbers.Real) and not isinstance(value, bool):
-        return _real(value)
-    return _each(_float_or_floats, _items(value, MAX_SAMPLES))
-
-
-def _segment(value: object) -> dict[str, Any]:
-    if not isinstance(value, Mapping):
-        raise ValueError(f"expected a map, got {_show(value)}")
-    if len(value) > MAX_SEGMENT_KEYS:
-        raise ValueError(f"more than {MAX_SEGMENT_KEYS} keys")
-    out = {}
-    for key, item in value.items():
-        try:
-            out[_text(key)] = _segment_value(item)
-        except ValueError as exc:
-            raise ValueError(f"[{key!r}]: {exc}") from None
-    return out
-
-
-def _segments(value: object) -> tuple[dict[str, Any], ...]:
-    return _each(_segment, _items(value, MAX_SEGMENTS))
-
-
-Id = Annotated[str, _id]
-OptionalId = Annotated[str, _optional_id]
-Text = Annotated[str, _text]
-Count = Annotated[int, _count]
-PositiveCount = Annotated[int, _positive_count]
-Real = Annotated[float, _real]
-NonNegative = Annotated[float, _non_negative]
-Positive = Annotated[float, _positive]
-SegmentValue = str | int | float | Sequence[float | Sequence[float]]
-
-
-_SPECS: dict[type, tuple[tuple[str, Checker], ...]] = {}
-
-
-def _spec(cls: type[Message]) -> tuple[tuple[str, Checker], ...]:
-    """(field name, checker) for every field of ``cls``, from its ``Annotated`` hints."""
-    if (cached := _SPECS.get(cls)) is not None:
-        return cached
-    hints = get_type_hints(cls, include_extras=True)
-    spec = []
-    for field in dataclasses.fields(cls):
-        checkers = [m for m in getattr(hints[field.name], "__metadata__", ()) if callable(m)]
-        if len(checkers) != 1:
-            raise TypeError(f"{cls.__name__}.{field.name} needs exactly one checker")
-        spec.append((field.name, checkers[0]))
-    _SPECS[cls] = tuple(spec)
-    return _SPECS[cls]
-
-
-@dataclasses.dataclass(frozen=True, kw_only=True)
-class Message:
-    """Base of every message: the common fields, validation, encode and decode."""
+class Message(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=True, tag_field="t"):
+    """Base of every message: the schema version, ``seq`` and ``stamp_ns``; encode and decode."""
 
     TAG: ClassVar[str] = ""
+    v: Literal[2] = SCHEMA_VERSION
     seq: Count
     stamp_ns: Count
 
-    def __post_init__(self) -> None:
-        cls = type(self)
-        if MESSAGE_TYPES.get(cls.TAG) is not cls:
-            raise TypeError(f"{cls.__name__} is not a registered message type")
-        for name, check in _spec(cls):
-            try:
-                value = check(getattr(self, name))
-            except ValueError as exc:
-                raise ValueError(f"{cls.__name__}.{name}: {exc}") from None
-            object.__setattr__(self, name, value)
-        self._check()
-
-    def _check(self) -> None:
-        """Cross-field rules; raise ValueError naming the field."""
-
     def encode(self) -> bytes:
-        body: dict[str, Any] = {"v": SCHEMA_VERSION, "t": self.TAG}
-        for name, _ in _spec(type(self)):
-            body[name] = getattr(self, name)
-        data: bytes = msgpack.packb(body, use_bin_type=True)
+        data = _ENCODER.encode(self)
         if len(data) > MAX_MESSAGE_BYTES:
             raise ValueError(
                 f"{type(self).__name__} encodes to {len(data)} bytes > MAX_MESSAGE_BYTES "
@@ -367,211 +117,323 @@ class Message:
         return data
 
     @classmethod
-    def decode(cls, data: bytes, *, max_bytes: int = MAX_MESSAGE_BYTES) -> Self:
+    def decode(
+        cls, data: bytes | bytearray | memoryview, *, max_bytes: int = MAX_MESSAGE_BYTES
+    ) -> Self:
         """Decode bytes that must hold a ``cls`` message; raise DecodeError otherwise."""
-        obj = _unpack(data, max_bytes)
-        tag = obj.get("t")
-        if cls.TAG and tag != cls.TAG:
-            raise DecodeError(f"expected type tag {cls.TAG!r}, got {_show(tag)}")
-        target = MESSAGE_TYPES[tag] if isinstance(tag, str) and tag in MESSAGE_TYPES else None
-        if target is None:
-            raise DecodeError(f"unknown type tag {_show(tag)}")
-        names = {name for name, _ in _spec(target)}
-        given = obj.keys() - {"v", "t"}
-        if missing := names - given:
-            raise DecodeError(f"{target.__name__}: missing fields {sorted(missing)}")
-        if unknown := given - names:
-            raise DecodeError(f"{target.__name__}: unknown fields {sorted(unknown, key=repr)}")
+        if not isinstance(data, bytes | bytearray | memoryview):
+            raise DecodeError(f"expected bytes, got {type(data).__name__}")
+        if len(data) > max_bytes:
+            raise DecodeError(f"message of {len(data)} bytes exceeds the {max_bytes}-byte limit")
+        decoder = _DECODERS.get(cls)
+        if decoder is None:
+            decoder = _DECODERS[cls] = msgspec.msgpack.Decoder(cls)
         try:
-            message = target(**{name: obj[name] for name in names})
-        except ValueError as exc:
-            raise DecodeError(str(exc)) from exc
-        assert isinstance(message, cls)  # target is cls, or any registered type for Message
-        return message
+            msg: Self = decoder.decode(data)
+        except (msgspec.DecodeError, ValueError, TypeError) as exc:
+            raise DecodeError(f"{cls.__name__}: {exc}") from None
+        return msg
 
 
-def _unpack(data: object, max_bytes: int) -> dict[str, Any]:
-    if not isinstance(data, bytes | bytearray):
-        raise DecodeError(f"expected bytes, got {type(data).__name__}")
-    if len(data) > max_bytes:
-        raise DecodeError(f"message of {len(data)} bytes exceeds the {max_bytes}-byte limit")
-    try:
-        obj = msgpack.unpackb(data, **_UNPACK_OPTIONS)
-    except _UNPACK_ERRORS as exc:
-        raise DecodeError(f"not a valid msgpack document: {exc}") from exc
-    if not isinstance(obj, dict):
-        raise DecodeError(f"top level must be a map, got {type(obj).__name__}")
-    version = obj.get("v")
-    if type(version) is not int or version != SCHEMA_VERSION:
-        raise DecodeError(f"schema version must be {SCHEMA_VERSION}, got {_show(version)}")
-    return obj
+_ENCODER = msgspec.msgpack.Encoder()
+_DECODERS: dict[type, msgspec.msgpack.Decoder[Any]] = {}
 
 
-def decode_any(data: bytes, *, max_bytes: int = MAX_MESSAGE_BYTES) -> Message:
-    """Decode a message of any registered type, dispatching on its type tag."""
-    return Message.decode(data, max_bytes=max_bytes)
+def _unique(ids: tuple[str, ...], what: str) -> None:
+    if len(set(ids)) != len(ids):
+        raise ValueError(f"{what}: duplicate robot ids in {list(ids)}")
 
 
-@dataclasses.dataclass(frozen=True, kw_only=True)
-class Pose(Message):
-    """Mocap / UWB measurement of one robot (also simulated ground truth, on its own key)."""
+class BodyPose(msgspec.Struct, frozen=True, array_like=True, forbid_unknown_fields=True):
+    """One tracked robot in a frame; ``valid`` False: the system lost it in this frame (its
+    coordinates are then meaningless, conventionally 0)."""
 
-    TAG: ClassVar[str] = "pose"
     robot_id: Id
-    x_m: Real
-    y_m: Real
-    theta_rad: Real
-    tick: Count
-    sent_wall_ns: Count
+    x_m: Position
+    y_m: Position
+    theta_rad: Angle
+    valid: bool
 
 
-@dataclasses.dataclass(frozen=True, kw_only=True)
-class Odometry(Message):
-    """Integrated wheel-odometry pose (odom frame) and measured body twist."""
+class Frame(Message, frozen=True, tag="frame"):
+    """One localisation frame: every tracked robot, measured at ``stamp_ns`` (the clock).
 
-    TAG: ClassVar[str] = "odometry"
+    ``source`` names the localisation system (``mocap_sim``, ``optitrack``...), ``epoch`` its
+    current run (a restart picks a new one), ``frame`` the system's frame number. ``sent_ns`` is
+    when the frame was published, on the same clock as ``stamp_ns`` (the difference is the
+    localisation latency); ``wall_ns`` is the publishing host's wall clock (latency figures only).
+    """
+
+    source: Id
+    epoch: Count
+    frame: Count
+    sent_ns: Count
+    wall_ns: Count
+    bodies: Annotated[tuple[BodyPose, ...], msgspec.Meta(max_length=MAX_ROBOTS)]
+
+    def __post_init__(self) -> None:
+        _unique(tuple(b.robot_id for b in self.bodies), "Frame.bodies")
+        if self.sent_ns < self.stamp_ns:
+            raise ValueError(f"Frame.sent_ns {self.sent_ns} is before stamp_ns {self.stamp_ns}")
+
+    def body(self, robot_id: str) -> BodyPose | None:
+        for b in self.bodies:
+            if b.robot_id == robot_id:
+                return b
+        return None
+
+
+class RobotRef(msgspec.Struct, frozen=True, array_like=True, forbid_unknown_fields=True):
+    """One robot's reference state (a virtual unicycle on the path) and the pose it came from."""
+
     robot_id: Id
-    x_m: Real
-    y_m: Real
-    theta_rad: Real
-    v_mps: Real
-    omega_radps: Real
-    tick: Count
+    index: Annotated[int, msgspec.Meta(ge=0, lt=MAX_ROBOTS)]
+    role: Role
+    s_m: ArcLength
+    x_m: Position
+    y_m: Position
+    theta_rad: Angle
+    u_mps: Speed
+    omega_radps: TurnRate
+    kappa_per_m: Curvature
+    measured: BodyPose
+    """The robot's pose in the frame these references were computed from (as measured)."""
 
 
-@dataclasses.dataclass(frozen=True, kw_only=True)
-class Reference(Message):
-    """Coordinator -> agent: one robot's reference state, computed from the pose at ``tick``."""
+class References(Message, frozen=True, tag="references"):
+    """Coordinator -> agents, one per frame: the whole line's references and its state.
 
-    TAG: ClassVar[str] = "reference"
+    ``stamp_ns`` is the frame's stamp; ``frame_source`` / ``frame_epoch`` / ``frame`` name the frame;
+    ``frame_sent_ns`` and ``frame_wall_ns`` are copied from it. ``epoch`` is the coordinator's.
+    """
+
+    epoch: Count
+    frame_source: Id
+    frame_epoch: Count
+    frame: Count
+    frame_sent_ns: Count
+    frame_wall_ns: Count
+    path_id: Count
+    v_cmd_mps: ForwardSpeed
+    v_line_mps: ForwardSpeed
+    estop: bool
+    refs: Annotated[tuple[RobotRef, ...], msgspec.Meta(max_length=MAX_ROBOTS)]
+
+    def __post_init__(self) -> None:
+        _unique(tuple(r.robot_id for r in self.refs), "References.refs")
+
+    def of(self, robot_id: str) -> RobotRef | None:
+        for r in self.refs:
+            if r.robot_id == robot_id:
+                return r
+        return None
+
+
+class VelocityCommand(Message, frozen=True, tag="velocity_command"):
+    """Agent -> simulated base: the body twist computed from frame ``frame`` (``stamp_ns`` is that
+    frame's stamp). ``frame_wall_ns`` 0: carries no latency sample (a watchdog or exit stop)."""
+
     robot_id: Id
-    tick: Count
-    s_m: Real
-    x_m: Real
-    y_m: Real
-    theta_rad: Real
-    u_mps: Real
-    omega_radps: Real
-    kappa_per_m: Real
-    index: Count
-    role: Annotated[Role, _enum(Role)]
-    pose_sent_wall_ns: Count
+    epoch: Count
+    frame_source: OptionalId
+    frame_epoch: Count
+    frame: Count
+    u_mps: Speed
+    omega_radps: TurnRate
+    frame_wall_ns: Count
+    status: Status
 
 
-@dataclasses.dataclass(frozen=True, kw_only=True)
-class VelocityCommand(Message):
-    """Agent -> actuator: body twist computed from the pose at ``tick``."""
+class Odometry(Message, frozen=True, tag="odometry"):
+    """A base's integrated odometry pose (its own odom frame) and measured body twist, measured at
+    ``stamp_ns`` (the localisation's clock in simulation; the robot's clock on a real one)."""
 
-    TAG: ClassVar[str] = "velocity_command"
     robot_id: Id
-    tick: Count
-    u_mps: Real
-    omega_radps: Real
-    pose_sent_wall_ns: Count
-    status: Annotated[Status, _enum(Status)]
+    epoch: Count
+    x_m: Position
+    y_m: Position
+    theta_rad: Angle
+    v_mps: Speed
+    omega_radps: TurnRate
 
 
-@dataclasses.dataclass(frozen=True, kw_only=True)
-class TeleopCommand(Message):
-    """Operator command; ``value`` is radians (+left) for turn, m/s >= 0 for speed, else 0.0."""
+class TeleopCommand(Message, frozen=True, tag="teleop_command"):
+    """Operator command; ``value`` is radians (+left, within ±π) for turn, m/s >= 0 for speed, else
+    0.0. ``source`` is one teleop process (a new id every start: its epoch)."""
 
-    TAG: ClassVar[str] = "teleop_command"
-    kind: Annotated[TeleopKind, _enum(TeleopKind)]
-    value: Real
+    kind: TeleopKind
+    value: Annotated[float, msgspec.Meta(ge=-MAX_SPEED_MPS, le=MAX_SPEED_MPS)]
     source: Id
 
-    def _check(self) -> None:
+    def __post_init__(self) -> None:
         if self.kind is TeleopKind.SPEED and self.value < 0.0:
             raise ValueError(f"TeleopCommand.value: speed must be >= 0, got {self.value!r}")
+        if self.kind is TeleopKind.TURN and not -math.pi < self.value < math.pi:
+            raise ValueError(f"TeleopCommand.value: turn must be within ±π, got {self.value!r}")
         if self.kind not in (TeleopKind.SPEED, TeleopKind.TURN) and self.value != 0.0:
             raise ValueError(
                 f"TeleopCommand.value: must be 0.0 for {self.kind}, got {self.value!r}"
             )
 
 
-@dataclasses.dataclass(frozen=True, kw_only=True)
-class PathMessage(Message):
-    """The shared path: serialised segments (to rebuild it) and a display polyline."""
+class Segment(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """One path segment (a B-spline piece), as :meth:`conga.path.Segment.to_dict` describes it."""
 
-    TAG: ClassVar[str] = "path"
+    kind: Id
+    k: Annotated[int, msgspec.Meta(ge=1, le=5)]
+    periodic: bool
+    knots: Annotated[tuple[ArcLength, ...], msgspec.Meta(max_length=MAX_SAMPLES)]
+    coeffs: Annotated[tuple[tuple[Position, Position], ...], msgspec.Meta(max_length=MAX_SAMPLES)]
+    u_lo: ArcLength
+    u_hi: ArcLength
+    s0_m: ArcLength
+    length_m: Annotated[float, msgspec.Meta(ge=0.0, le=MAX_ARC_M)]
+
+    def to_dict(self) -> dict[str, Any]:
+        return msgspec.structs.asdict(self)
+
+
+class PathMessage(Message, frozen=True, tag="path"):
+    """The shared path: its segments (to rebuild it exactly) and a display polyline."""
+
+    epoch: Count
     path_id: Count
-    s_start_m: Real
-    s_end_m: Real
-    segments: Annotated[Sequence[dict[str, SegmentValue]], _segments]
-    samples_xy: Annotated[Sequence[Sequence[float]], _samples]
+    s_start_m: ArcLength
+    s_end_m: ArcLength
+    segments: Annotated[tuple[Segment, ...], msgspec.Meta(max_length=MAX_SEGMENTS)]
+    samples_xy: Annotated[
+        tuple[tuple[Position, Position], ...], msgspec.Meta(max_length=MAX_SAMPLES)
+    ]
 
-    def _check(self) -> None:
+    def __post_init__(self) -> None:
         if self.s_end_m < self.s_start_m:
             raise ValueError(
                 f"PathMessage.s_end_m: {self.s_end_m!r} < s_start_m {self.s_start_m!r}"
             )
 
 
-@dataclasses.dataclass(frozen=True, kw_only=True)
-class Roster(Message):
+class Roster(Message, frozen=True, tag="roster"):
     """Line order (live robots, leader first) and the state of every known robot."""
 
-    TAG: ClassVar[str] = "roster"
-    order: Annotated[Sequence[str], _id_list]
+    epoch: Count
+    order: Annotated[tuple[Id, ...], msgspec.Meta(max_length=MAX_ROBOTS)]
     leader: OptionalId
-    states: Annotated[Mapping[str, RobotState], _states]
-    spacing_m: Positive
-    speed_mps: NonNegative
+    states: Annotated[dict[Id, RobotState], msgspec.Meta(max_length=MAX_ROBOTS)]
+    spacing_m: Spacing
+    speed_mps: ForwardSpeed
     """The operator's commanded V_cmd (what a restarted coordinator resumes at; the leader's
     reference may be slower while the line waits for a gap to close)."""
 
-    def _check(self) -> None:
-        if len(set(self.order)) != len(self.order):
-            raise ValueError(f"Roster.order: duplicate robot ids in {list(self.order)}")
+    def __post_init__(self) -> None:
+        _unique(self.order, "Roster.order")
         expected = self.order[0] if self.order else ""
         if self.leader != expected:
             raise ValueError(f"Roster.leader: must be {expected!r} (order[0]), got {self.leader!r}")
+        missing = [rid for rid in self.order if rid not in self.states]
+        if missing:
+            raise ValueError(f"Roster.states: no state for robots in the order: {missing}")
 
 
-@dataclasses.dataclass(frozen=True, kw_only=True)
-class Tick(Message):
-    """Lockstep clock: tick ``tick`` starts; ticks are ``dt_ns`` apart."""
+class AgentStatus(Message, frozen=True, tag="agent_status"):
+    """Agent heartbeat and state (a few Hz), used to rebuild the roster and for operators."""
 
-    TAG: ClassVar[str] = "tick"
-    tick: Count
-    dt_ns: PositiveCount
-
-
-@dataclasses.dataclass(frozen=True, kw_only=True)
-class AgentStatus(Message):
-    """Agent heartbeat and state (~10 Hz), used to rebuild the roster."""
-
-    TAG: ClassVar[str] = "agent_status"
     robot_id: Id
+    epoch: Count
     kind: Id
-    status: Annotated[Status, _enum(Status)]
-    last_s_m: Real
-    pose_age_ms: NonNegative
-    reference_age_ms: NonNegative
+    driver: Id
+    status: Status
+    last_s_m: ArcLength
+    pose_age_ms: AgeMs
+    reference_age_ms: AgeMs
+    watchdog_stops: Count
+    """How many times the wall-clock watchdog has stopped the robot (inputs went stale)."""
 
 
-@dataclasses.dataclass(frozen=True, kw_only=True)
-class FaultEvent(Message):
+class CoordinatorStatus(Message, frozen=True, tag="coordinator_status"):
+    """The coordinator's state for operators and tools (~10 Hz of frame time): the clock, the
+    line, and how well the coordinator keeps up with the frames.
+
+    ``stamp_ns`` is the newest frame's stamp (the fleet's clock) and ``origin_ns`` the first
+    one's; ``clock_lag_ms`` is how far the frame clock has fallen behind the coordinator's wall
+    clock since the first frame (grows when the fleet runs slower than real time).
+    """
+
+    epoch: Count
+    frame_source: OptionalId
+    frame_epoch: Count
+    frame: Count
+    origin_ns: Count
+    frames: Count
+    late_frames: Count
+    """Frames whose references went out later than one frame period after the frame arrived."""
+    compute_p50_ms: AgeMs
+    compute_p99_ms: AgeMs
+    clock_lag_ms: SignedMs
+    order: Annotated[tuple[Id, ...], msgspec.Meta(max_length=MAX_ROBOTS)]
+    v_cmd_mps: ForwardSpeed
+    v_line_mps: ForwardSpeed
+    estop: bool
+    stopped: bool
+
+
+class FaultEvent(Message, frozen=True, tag="fault_event"):
     """An injected fault, for the recording; ``robot_id`` is "" when no robot is involved."""
 
-    TAG: ClassVar[str] = "fault_event"
     kind: Id
     robot_id: OptionalId
     detail: Text
 
 
 MESSAGE_TYPES: dict[str, type[Message]] = {
-    cls.TAG: cls
+    str(cls.__struct_config__.tag): cls
     for cls in (
-        Pose,
-        Odometry,
-        Reference,
+        Frame,
+        References,
         VelocityCommand,
+        Odometry,
         TeleopCommand,
         PathMessage,
         Roster,
-        Tick,
         AgentStatus,
+        CoordinatorStatus,
         FaultEvent,
     )
 }
+for _tag, _cls in MESSAGE_TYPES.items():
+    _cls.TAG = _tag
+_ANY = msgspec.msgpack.Decoder(
+    Frame
+    | References
+    | VelocityCommand
+    | Odometry
+    | TeleopCommand
+    | PathMessage
+    | Roster
+    | AgentStatus
+    | CoordinatorStatus
+    | FaultEvent
+)
+
+
+def decode_any(data: bytes, *, max_bytes: int = MAX_MESSAGE_BYTES) -> Message:
+    """Decode a message of any registered type, dispatching on its type tag."""
+    if not isinstance(data, bytes | bytearray | memoryview):
+        raise DecodeError(f"expected bytes, got {type(data).__name__}")
+    if len(data) > max_bytes:
+        raise DecodeError(f"message of {len(data)} bytes exceeds the {max_bytes}-byte limit")
+    try:
+        msg: Message = _ANY.decode(data)
+    except (msgspec.DecodeError, ValueError, TypeError) as exc:
+        raise DecodeError(str(exc)) from None
+    return msg
+
+
+M = TypeVar("M", bound=Message)
+
+
+def checked(msg: M) -> M:
+    """``msg`` validated as a receiver would (ValueError naming the field if it is not valid)."""
+    try:
+        return type(msg).decode(msg.encode())
+    except DecodeError as exc:
+        raise ValueError(str(exc)) from None

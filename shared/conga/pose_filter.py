@@ -12,7 +12,9 @@ rejected as outliers, unless ``max_rejections`` come in a row (then the estimate
 
 from __future__ import annotations
 
+import bisect
 import math
+from collections import deque
 from dataclasses import dataclass, replace
 
 from conga.geometry import rotate, wrap
@@ -124,8 +126,9 @@ def _gain(dt_s: float, tau_s: float) -> float:
 
 
 XYT = tuple[float, float, float]
-ODOMETRY_HISTORY = 256
-"""Ticks of odometry a tracker keeps to bring delayed measurements forward."""
+"""A pose as a plain ``(x, y, theta)`` triple (a :class:`conga.geometry.Pose2D` is one)."""
+ODOMETRY_HISTORY_NS = 2_000_000_000
+"""How much odometry a tracker keeps to bring delayed measurements forward."""
 # An odometry step is used only if the base could have driven it: twice its limits, plus slack.
 _ODOM_SPEED_FACTOR = 2.0
 _ODOM_SLACK_M = 0.005
@@ -133,15 +136,15 @@ _ODOM_SLACK_RAD = 0.05
 
 
 class PoseTracker:
-    """One robot's pose estimate from its odometry and its global measurements, tick by tick.
+    """One robot's pose estimate from its odometry and its global measurements, by their stamps.
 
     Odometry predicts (an increment the base could not have driven, e.g. a restarted base's new
     frame, is skipped and counted in ``odometry_jumps``); each measurement is first brought forward
-    by the odometry since the tick it was taken at (mocap / UWB latency), then corrects through
-    :func:`correct` (gated: ``rejected`` counts outliers). The robot agent tracks its own robot
-    with one; the coordinator tracks every robot with one, so the arc length it propagates from is
-    as smooth as the estimate each agent steers by (UWB noise would otherwise shake every
-    follower's reference).
+    by the odometry since the instant it was measured (the localisation's latency: the odometry
+    pose at that stamp is interpolated between the samples around it), then corrects through
+    :func:`correct` (gated: ``rejected`` counts outliers). Odometry and measurements may come at
+    different rates; their stamps must be on one clock. The robot agent tracks its own robot with
+    one; the coordinator tracks every robot with one when the localisation is UWB-grade.
     """
 
     def __init__(self, cfg: FilterConfig, *, u_max_mps: float, omega_max_radps: float) -> None:
@@ -153,8 +156,7 @@ class PoseTracker:
         self._u_max = u_max_mps
         self._omega_max = omega_max_radps
         self._estimate: PoseEstimate | None = None
-        self._odom: tuple[int, int, XYT] | None = None  # (tick, stamp_ns, pose) of the last one
-        self._history: dict[int, XYT] = {}
+        self._history: deque[tuple[int, XYT]] = deque()  # (stamp_ns, odometry pose), in order
         self.rejected = 0
         """Measurements the gate rejected as outliers."""
         self.odometry_jumps = 0
@@ -164,32 +166,35 @@ class PoseTracker:
     def estimate(self) -> PoseEstimate | None:
         return self._estimate
 
-    def on_odometry(self, tick: int, stamp_ns: int, pose: XYT) -> XYT | None:
-        """Predict with the base's odometry pose of ``tick``; returns the increment it skipped as
-        a jump (None: used, or nothing to predict from). A repeat of the last tick is ignored."""
-        last = self._odom
-        if last is not None and tick == last[0]:
+    def reset_odometry(self) -> None:
+        """The base's odometry starts a new frame (its driver restarted): forget the old one."""
+        self._history.clear()
+
+    def on_odometry(self, stamp_ns: int, pose: XYT) -> XYT | None:
+        """Predict with the base's odometry pose measured at ``stamp_ns``; returns the increment it
+        skipped as a jump (None: used, or nothing to predict from). A sample not newer than the
+        last one is ignored."""
+        hist = self._history
+        last = hist[-1] if hist else None
+        if last is not None and stamp_ns <= last[0]:
             return None
         skipped = None
-        if last is not None and tick < last[0]:
-            self._history.clear()  # the base restarted: its odometry frame is new
-        elif last is not None and self._estimate is not None:
-            increment = odometry_increment(last[2], pose)
-            if self._drivable(increment, stamp_ns - last[1]):
+        if last is not None and self._estimate is not None:
+            increment = odometry_increment(last[1], pose)
+            if self._drivable(increment, stamp_ns - last[0]):
                 self._estimate = predict(self._estimate, increment, stamp_ns)
             else:
                 self.odometry_jumps += 1
-                self._history.clear()  # a new frame from here on
+                hist.clear()  # a new frame from here on
                 skipped = increment
-        self._odom = (tick, stamp_ns, pose)
-        self._history[tick] = pose
-        if len(self._history) > ODOMETRY_HISTORY:
-            del self._history[next(iter(self._history))]  # the oldest (ticks only grow)
+        hist.append((stamp_ns, (float(pose[0]), float(pose[1]), float(pose[2]))))
+        while hist and stamp_ns - hist[0][0] > ODOMETRY_HISTORY_NS:
+            hist.popleft()
         return skipped
 
-    def on_measurement(self, tick: int, stamp_ns: int, pose: XYT) -> bool:
-        """Correct with a global measurement taken at ``tick``; False if gated out as an outlier."""
-        x, y, th = self._brought_forward(tick, pose)
+    def on_measurement(self, stamp_ns: int, pose: XYT) -> bool:
+        """Correct with a global measurement taken at ``stamp_ns``; False if gated out."""
+        x, y, th = self._brought_forward(stamp_ns, pose)
         if self._estimate is None:
             self._estimate = seed(x, y, th, stamp_ns)
             return True
@@ -206,10 +211,27 @@ class PoseTracker:
         turn_rad = _ODOM_SPEED_FACTOR * self._omega_max * dt_s + _ODOM_SLACK_RAD
         return math.hypot(increment[0], increment[1]) <= reach_m and abs(increment[2]) <= turn_rad
 
-    def _brought_forward(self, tick: int, pose: XYT) -> XYT:
-        then = self._history.get(tick)
-        if then is None or self._odom is None or self._odom[0] <= tick:
+    def _odometry_at(self, stamp_ns: int) -> XYT | None:
+        """The odometry pose at ``stamp_ns``, interpolated (None: outside the history)."""
+        hist = self._history
+        if not hist or stamp_ns < hist[0][0] or stamp_ns > hist[-1][0]:
+            return None
+        i = bisect.bisect_left(hist, stamp_ns, key=lambda item: item[0])
+        t1, p1 = hist[i]
+        if t1 == stamp_ns or i == 0:
+            return p1
+        t0, p0 = hist[i - 1]
+        a = (stamp_ns - t0) / (t1 - t0)
+        return (
+            p0[0] + a * (p1[0] - p0[0]),
+            p0[1] + a * (p1[1] - p0[1]),
+            wrap(p0[2] + a * wrap(p1[2] - p0[2])),
+        )
+
+    def _brought_forward(self, stamp_ns: int, pose: XYT) -> XYT:
+        then = self._odometry_at(stamp_ns)
+        if then is None or self._history[-1][0] <= stamp_ns:
             return pose
-        dx, dy, dth = odometry_increment(then, self._odom[2])
+        dx, dy, dth = odometry_increment(then, self._history[-1][1])
         ox, oy = rotate(dx, dy, pose[2])
         return pose[0] + ox, pose[1] + oy, wrap(pose[2] + dth)

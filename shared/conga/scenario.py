@@ -14,11 +14,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from conga.control import GAINS, Gains
+from conga.control import Gains
 from conga.keys import check_id
+from conga.kinds import KINDS as _KIND_REGISTRY
+from conga.kinds import default_gains
 from conga.path import Path as CongaPath
 
-KINDS = ("turtlebot3", "laikago")
+KINDS = tuple(_KIND_REGISTRY)
 LAWS = ("paper", "frenet")
 PROPAGATIONS = ("spatial", "time")
 CLOCKS = ("lockstep", "realtime")
@@ -114,6 +116,12 @@ class FaultSpec:
 
 
 @dataclass(frozen=True, kw_only=True)
+class SiteSpec:
+    bounds_m: tuple[float, float, float, float] = (-100.0, -100.0, 100.0, 100.0)
+    """Where robots can be (x_min, y_min, x_max, y_max): a measurement outside is not believed."""
+
+
+@dataclass(frozen=True, kw_only=True)
 class RunSpec:
     duration_s: float = 40.0
     clock: str = "lockstep"
@@ -130,6 +138,7 @@ class Scenario:
     teleop: tuple[TeleopStep, ...]
     faults: tuple[FaultSpec, ...]
     run: RunSpec
+    site: SiteSpec = field(default_factory=SiteSpec)
 
     @property
     def robot_ids(self) -> tuple[str, ...]:
@@ -158,7 +167,9 @@ def load(path: str | Path) -> Scenario:
 
 def parse(data: Mapping[str, Any], *, name: str = "scenario") -> Scenario:
     _keys(
-        "top level", data, {"name", "fleet", "robots", "path", "mocap", "teleop", "faults", "run"}
+        "top level",
+        data,
+        {"name", "fleet", "robots", "path", "mocap", "teleop", "faults", "run", "site"},
     )
     name = str(data.get("name", name))
     fleet = _fleet(_table(data, "fleet", required=True))
@@ -168,6 +179,7 @@ def parse(data: Mapping[str, Any], *, name: str = "scenario") -> Scenario:
     teleop = _teleop(_table(data, "teleop"))
     faults = _faults(_table(data, "faults"), {r.robot_id for r in robots})
     run = _run(_table(data, "run"))
+    site = _site(_table(data, "site"))
     return Scenario(
         name=name,
         fleet=fleet,
@@ -177,6 +189,7 @@ def parse(data: Mapping[str, Any], *, name: str = "scenario") -> Scenario:
         teleop=teleop,
         faults=faults,
         run=run,
+        site=site,
     )
 
 
@@ -229,13 +242,13 @@ def _robots(value: Any) -> tuple[RobotSpec, ...]:
         except ValueError as exc:
             raise ScenarioError(f"{where} id: {exc}") from None
         kind = _choice(where, r, "kind", KINDS, "turtlebot3")
-        default_gains = GAINS["mixed"] if len(kinds) > 1 else GAINS[kind]
+        gains = default_gains(kind, kinds)
         out.append(
             RobotSpec(
                 robot_id=str(rid),
                 kind=kind,
                 law=_choice(where, r, "law", LAWS, "paper"),
-                gains=_gains(where, r.get("gains"), default_gains),
+                gains=_gains(where, r.get("gains"), gains),
             )
         )
     ids = [r.robot_id for r in out]
@@ -383,6 +396,23 @@ def _faults(t: Mapping[str, Any], robot_ids: set[str]) -> tuple[FaultSpec, ...]:
             )
         )
     return tuple(sorted(out, key=lambda f: f.t_s))
+
+
+def _site(t: Mapping[str, Any]) -> SiteSpec:
+    where = "[site]"
+    _keys(where, t, {"bounds_m"})
+    if "bounds_m" not in t:
+        return SiteSpec()
+    b = t["bounds_m"]
+    ok = isinstance(b, list) and len(b) == 4
+    ok = ok and all(not isinstance(v, bool) and isinstance(v, int | float) for v in b)
+    ok = ok and all(math.isfinite(v) for v in b) and b[0] < b[2] and b[1] < b[3]
+    if not ok:
+        raise ScenarioError(
+            f"{where} bounds_m: must be [x_min, y_min, x_max, y_max] with x_min < x_max and "
+            f"y_min < y_max, got {b!r}"
+        )
+    return SiteSpec(bounds_m=(float(b[0]), float(b[1]), float(b[2]), float(b[3])))
 
 
 def _run(t: Mapping[str, Any]) -> RunSpec:

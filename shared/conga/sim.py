@@ -1,8 +1,11 @@
-"""In-process closed-loop fleet simulation: propagation + tracking laws + unicycle kinematics.
+"""In-process closed-loop fleet simulation: the real coordinator and agent cores over unicycle
+kinematics.
 
-Deterministic, no processes, no Zenoh. Used by the closed-loop tests, the kinematic demo and the
-"distributed vs in-process" benchmark. Robots can be stalled (their wheels blocked) and can have a
-first-order actuator lag (a quadruped-like follower).
+Deterministic, no processes, no Zenoh. Each step is one localisation frame (every robot measured
+exactly), the coordinator core's references for it (:class:`conga.coordinator.CoordinatorCore`),
+each robot's agent core (:class:`conga.agent.AgentCore`) and one step of unicycle kinematics. Used
+by the closed-loop tests, ``conga sim`` and the benchmarks. Robots can be stalled (their wheels
+blocked) and can have a first-order actuator lag (a quadruped-like follower).
 """
 
 from __future__ import annotations
@@ -13,29 +16,26 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from conga.control import (
-    GAINS,
-    TURTLEBOT3_LIMITS,
-    ZERO,
-    Command,
-    Gains,
-    Limits,
-    Pose2D,
-    RefState,
-    get_law,
-    select_frame,
-)
+from conga.agent import AgentConfig, AgentCore
+from conga.control import Command, Gains, Limits
+from conga.coordinator import CoordinatorConfig, CoordinatorCore
+from conga.geometry import Pose2D
+from conga.kinds import TURTLEBOT3
 from conga.kinematics import lag_step, unicycle_step
+from conga.messages import BodyPose, Frame, TeleopCommand, TeleopKind
 from conga.path import FloatArray, Path
-from conga.propagation import PropagationConfig, initial_state, propagate
-from conga.replan import Method, extend, extend_straight
+from conga.propagation import PropagationConfig, initial_state
+from conga.replan import Method
+
+SOURCE = "kinematic"
+_NS_PER_S = 1_000_000_000
 
 
 @dataclass(frozen=True, kw_only=True)
 class SimRobot:
     robot_id: str
-    gains: Gains = GAINS["turtlebot3"]
-    limits: Limits = TURTLEBOT3_LIMITS
+    gains: Gains = TURTLEBOT3.gains
+    limits: Limits = TURTLEBOT3.limits
     law: str = "paper"
     frame_change: bool = True
     frame_step_rad: float = math.pi / 4
@@ -136,25 +136,23 @@ def run(
     s_lead = (
         path.s_start_m + (len(ids) - 1) * prop.spacing_m if s_leader0_m is None else s_leader0_m
     )
-    state = initial_state(ids, s_lead, prop)
-    start = path.evaluate(np.array(state.s_ref_m))
+    start = path.evaluate(np.array(initial_state(ids, s_lead, prop).s_ref_m))
     poses = [
-        Pose2D(
-            x_m=float(start.x_m[i]), y_m=float(start.y_m[i]), theta_rad=float(start.theta_rad[i])
-        )
+        Pose2D(float(start.x_m[i]), float(start.y_m[i]), float(start.theta_rad[i]))
         for i in range(len(ids))
     ]
     if initial_offset is not None:
         poses = [
-            Pose2D(x_m=p.x_m + o[0], y_m=p.y_m + o[1], theta_rad=p.theta_rad + o[2])
+            Pose2D(p.x_m + o[0], p.y_m + o[1], p.theta_rad + o[2])
             for p, o in zip(poses, initial_offset, strict=True)
         ]
-    s_meas = dict(zip(ids, state.s_ref_m, strict=True))
-    frames = [select_frame(float(th), 0.0) for th in start.theta_rad]
-    actual = [ZERO for _ in ids]
-    laws = [get_law(r.law) for r in robots]
-    pending = sorted(events, key=lambda e: e.t_s)
-    v_cmd = cfg.v_cmd_mps
+    coordinator = CoordinatorCore(_coordinator_config(ids, robots, cfg), path, s_lead)
+    for rid in ids:
+        coordinator.on_alive(rid, True)
+    for i, ev in enumerate(sorted(events, key=lambda e: e.t_s)):
+        coordinator.on_teleop(_teleop(i, ev))
+    agents = [AgentCore(_agent_config(r)) for r in robots]
+    actual = [Command(u_mps=0.0, omega_radps=0.0) for _ in ids]
     steps = round(cfg.duration_s / cfg.dt_s)
     rec = {
         k: np.empty((steps, len(ids))) for k in ("x", "y", "th", "rx", "ry", "rth", "s", "u", "w")
@@ -162,46 +160,32 @@ def run(
     t_axis: FloatArray = np.arange(steps, dtype=float) * cfg.dt_s
     for k in range(steps):
         t = k * cfg.dt_s
-        while pending and pending[0].t_s <= t:
-            ev = pending.pop(0)
-            if isinstance(ev, Turn):
-                path = extend(
-                    path,
-                    state.s_ref_m[0],
-                    ev.turn_rad,
-                    cfg.goal_m,
-                    method=cfg.method,
-                    bend_m=cfg.bend_m,
-                )
-            else:
-                v_cmd = ev.speed_mps
-        if path.s_end_m - state.s_ref_m[0] < cfg.keep_ahead_m:
-            path = extend_straight(path, cfg.goal_m)
-        projected = path.project_many(
-            [(p.x_m, p.y_m) for p in poses],
-            s_guess_m=[s_meas[rid] for rid in ids],
-            window_m=cfg.projection_window_m,
+        stamp_ns = round(t * _NS_PER_S)
+        bodies = tuple(
+            BodyPose(rid, p.x_m, p.y_m, p.theta_rad, True)
+            for rid, p in zip(ids, poses, strict=True)
         )
-        s_meas = dict(zip(ids, (float(v) for v in projected), strict=True))
-        state, refs = propagate(state, path, s_meas, v_cmd_mps=v_cmd, dt_s=cfg.dt_s, cfg=prop)
-        for i, (robot, ref) in enumerate(zip(robots, refs, strict=True)):
-            rs = RefState(
-                x_m=ref.x_m,
-                y_m=ref.y_m,
-                theta_rad=ref.theta_rad,
-                u_mps=ref.u_mps,
-                omega_radps=ref.omega_radps,
+        frame = Frame(
+            seq=k,
+            stamp_ns=stamp_ns,
+            source=SOURCE,
+            epoch=0,
+            frame=k,
+            sent_ns=stamp_ns,
+            wall_ns=0,
+            bodies=bodies,
+        )
+        out = coordinator.on_frame(frame)
+        refs = {r.robot_id: r for r in out.references.refs}
+        for i, (robot, agent) in enumerate(zip(robots, agents, strict=True)):
+            ref = refs[robot.robot_id]
+            cmd, _, _ = agent.on_frame(
+                stamp_ns=stamp_ns,
+                measured=bodies[i],
+                reference=ref,
+                reference_stamp_ns=out.references.stamp_ns,
             )
-            if robot.law == "paper" and robot.frame_change:
-                frames[i] = select_frame(
-                    ref.theta_rad,
-                    frames[i],
-                    step_rad=robot.frame_step_rad,
-                    switch_rad=robot.frame_switch_rad,
-                )
-            frame = frames[i] if robot.frame_change else 0.0
-            out = laws[i](poses[i], rs, robot.gains, robot.limits, frame_rad=frame)
-            actual[i] = lag_step(actual[i], out.sent, robot.actuator_tau_s, cfg.dt_s)
+            actual[i] = lag_step(actual[i], cmd, robot.actuator_tau_s, cfg.dt_s)
             moving = actual[i]
             if any(
                 st.robot_id == robot.robot_id and st.t_start_s <= t < st.t_start_s + st.duration_s
@@ -215,9 +199,9 @@ def run(
                 ref.x_m,
                 ref.y_m,
                 ref.theta_rad,
-                s_meas[robot.robot_id],
-                out.sent.u_mps,
-                out.sent.omega_radps,
+                out.s_measured_m.get(robot.robot_id, math.nan),
+                cmd.u_mps,
+                cmd.omega_radps,
             )
             for key, value in zip(rec, row, strict=True):
                 rec[key][k, i] = value
@@ -234,6 +218,45 @@ def run(
         s_measured_m=rec["s"],
         u_mps=rec["u"],
         omega_radps=rec["w"],
-        path=path,
+        path=coordinator.path,
         event_times_s=tuple(e.t_s for e in sorted(events, key=lambda e: e.t_s)),
     )
+
+
+def _coordinator_config(
+    ids: tuple[str, ...], robots: Sequence[SimRobot], cfg: SimConfig
+) -> CoordinatorConfig:
+    return CoordinatorConfig(
+        robot_ids=ids,
+        propagation=cfg.propagation,
+        speed_mps=cfg.v_cmd_mps,
+        replan=cfg.method,
+        goal_m=cfg.goal_m,
+        bend_m=cfg.goal_m / 2 if cfg.bend_m is None else cfg.bend_m,  # extend()'s default
+        keep_ahead_m=cfg.keep_ahead_m,
+        prune_behind_m=1.0e6,  # keep the whole path: results report it
+        window_m=cfg.projection_window_m,
+        limits={r.robot_id: r.limits for r in robots},
+    )
+
+
+def _agent_config(robot: SimRobot) -> AgentConfig:
+    return AgentConfig(
+        robot_id=robot.robot_id,
+        kind="kinematic",
+        law=robot.law,
+        gains=robot.gains,
+        limits=robot.limits,
+        frame_step_rad=robot.frame_step_rad,
+        frame_switch_rad=robot.frame_switch_rad,
+        frame_change=robot.frame_change,
+    )
+
+
+def _teleop(seq: int, ev: Turn | SpeedChange) -> TeleopCommand:
+    stamp_ns = round(ev.t_s * _NS_PER_S)
+    if isinstance(ev, Turn):
+        kind, value = TeleopKind.TURN, ev.turn_rad
+    else:
+        kind, value = TeleopKind.SPEED, ev.speed_mps
+    return TeleopCommand(seq=seq, stamp_ns=stamp_ns, kind=kind, value=value, source=SOURCE)

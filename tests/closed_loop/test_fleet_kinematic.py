@@ -7,7 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from conga.control import GAINS, Limits
+from conga.control import Limits
+from conga.kinds import KINDS, MIXED_GAINS
 from conga.metrics import settle_time
 from conga.path import Path
 from conga.propagation import PropagationConfig
@@ -115,7 +116,7 @@ def lagged_run(gains: str, law: str, heading: float, frame_change: bool) -> floa
         SimRobot(
             robot_id=f"q{i}",
             law=law,
-            gains=GAINS[gains],
+            gains=MIXED_GAINS if gains == "mixed" else KINDS[gains].gains,
             limits=QUAD_LIMITS,
             actuator_tau_s=0.3,
             frame_change=frame_change,

@@ -43,7 +43,7 @@ from conga.telemetry import Telemetry
 from services.common.bus import BusConfig, RateLimitedLog, endpoint, free_ports, open_session
 from services.mocap_sim.config import MocapSimConfig
 from services.mocap_sim.loop import MocapSimLoop
-from services.mocap_sim.robots import spawn_poses
+from services.simulation.robots import spawn_poses
 from services.robot_agent.agent import AgentService
 from services.robot_agent.config import AgentConfig, from_scenario
 from services.robot_agent.drivers import DriverSettings, SimDriver

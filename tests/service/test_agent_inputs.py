@@ -36,7 +36,7 @@ from conga.messages import (
 from conga.pose_filter import FilterConfig
 from services.common.bus import TickOrder
 from services.common.runner import parse_common
-from services.mocap_sim.noise import MocapModel, NoiseConfig
+from services.simulation.noise import MocapModel, NoiseConfig
 from services.robot_agent.agent import AgentCore
 from services.robot_agent.app import build_parser
 from services.robot_agent.config import AgentConfig

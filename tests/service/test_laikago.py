@@ -19,10 +19,10 @@ from conga.control import LAIKAGO_LIMITS
 from conga.scenario import load
 from conga.telemetry import Telemetry, read_recording
 from services import report
-from services.mocap_sim import locomotion, world
-from services.mocap_sim.firmware import DiffDriveFirmware
-from services.mocap_sim.robots import SPAWNERS, RobotKindError, check_supported, has_fallen
-from services.mocap_sim.world import World
+from services.simulation import locomotion, world
+from services.simulation.firmware import DiffDriveFirmware
+from services.simulation.robots import SPAWNERS, RobotKindError, check_supported, has_fallen
+from services.simulation.world import World
 
 try:
     locomotion.check_available()
@@ -31,7 +31,7 @@ except locomotion.LocomotionError as exc:  # a TurtleBot3-only install; `make te
         raise
     pytest.skip(f"motion_imitation is not installed: {exc}", allow_module_level=True)
 
-from services.mocap_sim.laikago import Laikago, LaikagoError, LaikagoSpec, firmware_for
+from services.simulation.laikago import Laikago, LaikagoError, LaikagoSpec, firmware_for
 
 HZ = 1000.0
 TICK_S = 1.0 / 120.0

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from conga.scenario import parse
-from services.mocap_sim.noise import (
+from services.simulation.noise import (
     Measurement,
     MocapModel,
     NoiseConfig,

@@ -42,8 +42,8 @@ from services.mocap_sim import app
 from services.mocap_sim.config import MocapSimConfig
 from services.mocap_sim.fault_events import FaultEventError, MocapFault, parse
 from services.mocap_sim.loop import LATENCY_ENTITY, MocapSimLoop
-from services.mocap_sim.noise import robot_rng
-from services.mocap_sim.robots import RobotKindError
+from services.simulation.noise import robot_rng
+from services.simulation.robots import RobotKindError
 
 FLEET = "mocaptest"
 RID = "r0"

@@ -10,9 +10,9 @@ import numpy as np
 import pybullet as p
 import pytest
 
-from services.mocap_sim.firmware import TB3_TICKS_PER_REV, DiffDriveFirmware, FirmwareError, Twist
-from services.mocap_sim.turtlebot3 import TurtleBot3, TurtleBot3Error, TurtleBot3Spec
-from services.mocap_sim.world import World, WorldError
+from services.simulation.firmware import TB3_TICKS_PER_REV, DiffDriveFirmware, FirmwareError, Twist
+from services.simulation.turtlebot3 import TurtleBot3, TurtleBot3Error, TurtleBot3Spec
+from services.simulation.world import World, WorldError
 
 DT_S = 1.0 / 240.0
 CONTROL_STEPS = 4  # firmware cycle: 60 Hz over a 240 Hz physics step

@@ -7,13 +7,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from conga.control import (
-    GAINS,
-    TURTLEBOT3_LIMITS,
     Command,
     ControlError,
     Gains,
     Limits,
-    Pose2D,
     RefState,
     frenet_law,
     get_law,
@@ -21,15 +18,28 @@ from conga.control import (
     saturate,
     select_frame,
 )
+from conga.geometry import Pose2D
+from conga.kinds import KINDS, LAIKAGO, MIXED_GAINS, TURTLEBOT3, default_gains, line_speed_limit_mps
 
-G = GAINS["turtlebot3"]
+G = TURTLEBOT3.gains
+TURTLEBOT3_LIMITS = TURTLEBOT3.limits
 WIDE = Limits(u_max_mps=100.0, omega_max_radps=100.0)
 
 
 def test_table_ii_gains() -> None:
-    assert GAINS["turtlebot3"] == Gains(lambda1=4.5, lambda2=7.5, lambda3=2.5)
-    assert GAINS["laikago"] == Gains(lambda1=4.5, lambda2=1.5, lambda3=2.5)
-    assert GAINS["mixed"] == Gains(lambda1=5.0, lambda2=1.0, lambda3=1.5)
+    assert TURTLEBOT3.gains == Gains(lambda1=4.5, lambda2=7.5, lambda3=2.5)
+    assert LAIKAGO.gains == Gains(lambda1=4.5, lambda2=1.5, lambda3=2.5)
+    assert MIXED_GAINS == Gains(lambda1=5.0, lambda2=1.0, lambda3=1.5)
+
+
+def test_kind_registry_defaults() -> None:
+    assert set(KINDS) == {"turtlebot3", "laikago"}
+    assert default_gains("laikago", ["laikago", "laikago"]) == LAIKAGO.gains
+    assert default_gains("laikago", ["turtlebot3", "laikago"]) == MIXED_GAINS
+    # A mixed line goes no faster than its slowest robot; a Laikago line has its own limit.
+    assert line_speed_limit_mps(["laikago", "turtlebot3"]) == TURTLEBOT3.limits.u_max_mps == 0.22
+    assert line_speed_limit_mps(["laikago"]) == LAIKAGO.limits.u_max_mps == 1.0
+    assert TURTLEBOT3.settle.pos_m == 0.02 and LAIKAGO.settle.pos_m == 0.05
 
 
 def test_paper_law_is_the_printed_formula() -> None:
