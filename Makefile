@@ -13,7 +13,7 @@ LAIKAGO_STAMP := $(VENV)/.laikago
 export RERUN_ANALYTICS = 0
 export RERUN_TELEMETRY_ENABLED = false
 
-.PHONY: all install laikago lint typecheck test test-fast demo sim bench bench-quick clean
+.PHONY: all install laikago netns-tools lint typecheck test test-fast demo sim bench bench-quick clean
 
 all: test
 
@@ -48,7 +48,14 @@ lint: install
 typecheck: install
 	$(BIN)/mypy shared/conga
 
-test: lint typecheck laikago
+# The multi-host test (tests/integration/test_multihost.py) builds network namespaces and drops
+# packets with nftables: both need root, as CI has. Without nft the test fails and says why.
+netns-tools:
+	@command -v nft >/dev/null 2>&1 || apt-get install -y -q nftables >/dev/null 2>&1 || \
+	  (apt-get update -q >/dev/null 2>&1 && apt-get install -y -q nftables >/dev/null 2>&1) || \
+	  echo "warning: could not install nftables (needs root); the multi-host test will fail"
+
+test: lint typecheck laikago netns-tools
 	$(BIN)/python -m pytest -q
 
 test-fast: install laikago

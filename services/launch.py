@@ -6,7 +6,8 @@ process group of their own (Ctrl-C reaches the launcher, which then stops them i
 output goes to ``RUN_DIR/<process>.log``. The run ends when mocap_sim finishes the scenario's duration
 (or on SIGINT/SIGTERM, or when a child crashes): every child gets SIGTERM (the clock first, then the
 coordinator and teleop, the agents last, each stage waited for), then SIGKILL after a grace period,
-always by PID. Then the per-process ``.rrd`` files are merged into ``recording.rrd`` and the
+always by PID. Then the per-process ``.rrd`` files are merged and compacted into
+``recording.rrd`` (``rerun rrd optimize``; the parts are removed once it is written) and the
 report is written.
 """
 
@@ -33,8 +34,12 @@ from conga import keys
 from conga.messages import DecodeError, FaultEvent, Frame
 from conga.scenario import CLOCKS, FaultSpec, Scenario, ScenarioError, load
 from services import faults as fault_lib
+from services import launch_plan
+from services import priority as priority_lib
+from services.census import BusCensus
 from services.common.zenoh_config import BusConfig, endpoint, free_ports, open_session
 from services.report import ReportError, format_table, report
+from services.site_check import SiteCheck
 from services.telemetry import (
     Telemetry,
     TelemetryError,
@@ -47,8 +52,7 @@ log = logging.getLogger("conga.launch")
 
 # Generous: on a loaded 2-core machine a Python child can take several seconds to flush and exit.
 STOP_GRACE_S = 15.0
-# Agents advertise a short lease so a hung (not killed) agent drops out of the roster quickly.
-AGENT_LEASE_MS = 500
+AGENT_LEASE_MS = launch_plan.AGENT_LEASE_MS
 
 
 @dataclass
@@ -75,7 +79,15 @@ class Launch:
     duration_s: float
     gui: bool = False
     keyboard: bool = False
+    connect: str | None = None
+    """An existing router to join (``--connect``); None: the launcher's own loopback hub."""
+    census: BusCensus | None = None
     viewer_port: int | None = None
+    priority: str = "auto"
+    """``--priority`` (:mod:`services.priority`); resolved against the clock in ``run``."""
+    _policy: str = "normal"
+    _priorities: list[priority_lib.Applied] = field(default_factory=list)
+    _hogs: priority_lib.HogGuard = field(default_factory=priority_lib.HogGuard)
     children: list[Child] = field(default_factory=list)
     hub_port: int = 0
     fleet: str = keys.DEFAULT_FLEET
@@ -83,41 +95,36 @@ class Launch:
     _stop_requested: bool = False
     _sim_ns: int = -1
     _tick_event: threading.Event = field(default_factory=threading.Event)
-    _clock_source: str = "mocap_sim"
+    _first_sent_ns: int | None = None
     _fault_records: list[fault_lib.FaultRecord] = field(default_factory=list)
+    site_check: SiteCheck | None = None
+    refused: str = ""
+    _started_s: float = 0.0
     _session: Any = None  # the hub's zenoh session, while the run is up
     _telemetry: Any = None
 
     # --- spawning --------------------------------------------------------------------------
 
     def plan(self) -> None:
-        ids = self.scenario.robot_ids
-        names = ["coordinator", *(f"robot_agent_{r}" for r in ids), "teleop", "mocap_sim"]
-        ports = free_ports(len(names) + 1)
-        self.hub_port = ports[0]
-        scenario_copy = self.run_dir / "scenario.toml"
-        common = [
-            str(scenario_copy),
-            "--run-dir", str(self.run_dir),
-            "--run-id", self.run_id,
-            "--clock", self.clock,
-            "--duration", repr(self.duration_s),
-            "--connect", endpoint(self.hub_port),
-        ]  # fmt: skip
-        if self.viewer_port is not None:
-            common += ["--viewer-url", viewer_url(self.viewer_port)]
-        modules = {"coordinator": "coordinator", "teleop": "teleop", "mocap_sim": "mocap_sim"}
-        for name, port in zip(names, ports[1:], strict=True):
-            module = modules.get(name, "robot_agent")
-            argv = [sys.executable, "-m", f"services.{module}", *common, "--listen", endpoint(port)]
-            if module == "robot_agent":
-                argv += ["--robot", name.removeprefix("robot_agent_")]
-                argv += ["--lease-ms", str(AGENT_LEASE_MS)]
-            if name == "mocap_sim" and self.gui:
-                argv.append("--gui")
-            if name == "teleop" and self.keyboard:
-                argv.append("--keyboard")
-            self.children.append(Child(name=name, argv=argv, log_path=self.run_dir / f"{name}.log"))
+        if self.connect is None:
+            (self.hub_port,) = free_ports(1)
+        planned = launch_plan.plan(
+            self.scenario,
+            scenario_copy=self.run_dir / "scenario.toml",
+            run_dir=self.run_dir,
+            run_id=self.run_id,
+            clock=self.clock,
+            duration_s=self.duration_s,
+            hub=None if self.connect else endpoint(self.hub_port),
+            connect=self.connect,
+            viewer_url=None if self.viewer_port is None else viewer_url(self.viewer_port),
+            gui=self.gui,
+            keyboard=self.keyboard,
+        )
+        for p in planned:
+            self.children.append(
+                Child(name=p.name, argv=p.argv, log_path=self.run_dir / f"{p.name}.log")
+            )
 
     def spawn(self, child: Child) -> None:
         env = dict(os.environ, RERUN_ANALYTICS="0", PYTHONUNBUFFERED="1")
@@ -135,7 +142,14 @@ class Launch:
         )
         if not keyboard and self._pgid is None:
             self._pgid = child.proc.pid
-        log.info("started %s (pid %d)", child.name, child.proc.pid)
+        applied = priority_lib.apply(child.proc.pid, child.name, self._policy)
+        self._priorities.append(applied)
+        if applied.policy != "normal":
+            self._hogs.watch(child.proc.pid, child.name, time.monotonic())
+        if applied.error is not None:
+            log.warning("%s: priority not raised: %s", child.name, applied.error)
+        raised = "" if applied.policy == "normal" else f", {applied.policy} {applied.value}"
+        log.info("started %s (pid %d%s)", child.name, child.proc.pid, raised)
 
     # --- running ---------------------------------------------------------------------------
 
@@ -144,9 +158,18 @@ class Launch:
             fault_lib.validate(fault)
         self.run_dir.mkdir(parents=True, exist_ok=True)
         shutil.copyfile(self.scenario_path, self.run_dir / "scenario.toml")
+        self._policy = priority_lib.resolve(self.priority, self.clock)
+        share = priority_lib.rt_share()
+        log.info(
+            "priority %s -> %s for the control processes (mocap_sim/localisation, coordinator, "
+            "agents)%s", self.priority, self._policy,
+            f"; the kernel keeps {100 * (1 - share):.0f} % for others"
+            if self._policy == "realtime" and share is not None else "",
+        )  # fmt: skip
         self.plan()
+        bus = self.connect or endpoint(self.hub_port)
         meta = {"run_id": self.run_id, "clock": self.clock, "scenario": self.scenario.name,
-                "duration_s": self.duration_s, "hub": endpoint(self.hub_port)}  # fmt: skip
+                "duration_s": self.duration_s, "hub": bus}  # fmt: skip
         (self.run_dir / "run.json").write_text(json.dumps(meta, indent=2))
         viewer = start_viewer_server(self.viewer_port) if self.viewer_port is not None else None
         if viewer is not None:
@@ -164,14 +187,22 @@ class Launch:
         previous = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
         crashed: list[str] = []
         try:
-            hub = BusConfig(listen=(endpoint(self.hub_port),))
+            if self.connect is not None:
+                hub = BusConfig(mode="client", connect=(self.connect,))
+            else:
+                hub = BusConfig(listen=(endpoint(self.hub_port),))
             with open_session(hub) as session:
                 if self.scenario.faults:  # the faults run on the fleet's clock: the frames
                     session.declare_subscriber(keys.frames(self.fleet), self._on_frame)
+                if self.site_check is not None:
+                    session.declare_subscriber(keys.frames(self.fleet), self.site_check.on_sample)
+                if self.census is not None:
+                    session.declare_subscriber(keys.everything(self.fleet), self.census.on_sample)
                 self._session = session
                 self._telemetry = telemetry
                 for child in list(self.children):
                     self.spawn(child)
+                self._started_s = time.monotonic()
                 crashed = self._wait()
                 self._stop_all()
         finally:
@@ -188,9 +219,20 @@ class Launch:
         exit_codes = {label(c): c.returncode for c in self.children}
         meta["exit_codes"] = exit_codes
         meta["faults"] = [r.to_json() for r in self._fault_records]
+        if self.census is not None:
+            meta["census"] = self.census.to_json(len(self.scenario.robots))
+        meta["priority"] = {
+            "asked": self.priority,
+            "policy": self._policy,
+            "processes": [a.to_json() for a in self._priorities],
+            "demoted": list(self._hogs.demoted),
+        }
         (self.run_dir / "run.json").write_text(json.dumps(meta, indent=2))
         self._merge()
         code = 0
+        if self.refused:
+            print(f"launch refused: {self.refused}", file=sys.stderr)
+            return 2
         if crashed:
             for name in crashed:
                 print(
@@ -217,18 +259,32 @@ class Launch:
             frame = Frame.decode(sample.payload.to_bytes())  # type: ignore[attr-defined]
         except DecodeError:
             return
-        if frame.source == self._clock_source:
-            self._sim_ns = max(self._sim_ns, frame.sent_ns)
-            self._tick_event.set()
+        if self._first_sent_ns is None:
+            self._first_sent_ns = frame.sent_ns  # faults count from the run's first frame
+        self._sim_ns = max(self._sim_ns, frame.sent_ns - self._first_sent_ns)
+        self._tick_event.set()
 
     def _wait(self) -> list[str]:
-        """Until mocap_sim ends the scenario, a child fails, or we are asked to stop."""
+        """Until the scenario ends (mocap_sim finishes it; without a simulator, its duration of
+        wall time), a child fails, the site is refused, or we are asked to stop."""
         schedule = fault_lib.Schedule(pending=list(self.scenario.faults))
         while not self._stop_requested:
             self._tick_event.wait(0.02)
             self._tick_event.clear()
+            for hog in self._hogs.check(time.monotonic()):
+                log.warning("%s kept a core busy: back to an ordinary priority", hog)
             if self._sim_ns >= 0:
                 self._run_faults(schedule, self._sim_ns)
+            if self.site_check is not None:
+                verdict = self.site_check.decide(self._started_s)
+                if verdict:
+                    log.error("site refused: %s", verdict)
+                    self.refused = verdict
+                    return []
+            simulated = any(c.name == "mocap_sim" for c in self.children)
+            if not simulated and time.monotonic() - self._started_s >= self.duration_s:
+                log.info("the run's %.0f s are up", self.duration_s)
+                return []
             for child in list(self.children):
                 assert child.proc is not None
                 if child.returncode is not None:
@@ -347,6 +403,8 @@ class Launch:
         parts = sorted(p for p in self.run_dir.glob("*.rrd") if p.name != "recording.rrd")
         if parts:
             merge_recordings(parts, self.run_dir / "recording.rrd")
+            for part in parts:  # all of them are in recording.rrd now
+                part.unlink()
 
 
 def _stop_stages(children: list[Child]) -> list[list[Child]]:
@@ -382,6 +440,23 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--viewer-port", type=int, default=9876)
     p.add_argument("--gui", action="store_true", help="PyBullet GUI window (needs a display)")
     p.add_argument("--keyboard", action="store_true", help="steer the leader from this terminal")
+    p.add_argument(
+        "--connect",
+        default=None,
+        metavar="ENDPOINT",
+        help="join this Zenoh router (e.g. tcp/10.0.0.1:7447 from `conga router`) instead of a "
+        "private loopback hub; every child is a client of it and nothing of ours listens",
+    )
+    p.add_argument(
+        "--census", action="store_true", help="count every publication by kind into run.json"
+    )
+    p.add_argument(
+        "--priority",
+        choices=priority_lib.PRIORITIES,
+        default="auto",
+        help="realtime runs: raise the control processes (realtime = SCHED_FIFO, nice = -10; "
+        "auto = the strongest the OS permits); written into run.json",
+    )
 
 
 def main(ns: argparse.Namespace) -> int:
@@ -399,15 +474,28 @@ def main(ns: argparse.Namespace) -> int:
         return 2
     stamp = dt.datetime.now().strftime("%Y%m%d-%H%M%S")
     run_dir = ns.run_dir or Path("runs") / f"{stamp}-{scenario.name}"
+    clock = launch_plan.clock_of(scenario, ns.clock)
+    if ns.clock == "lockstep" and clock != "lockstep":
+        print(
+            "error: --clock lockstep needs the simulator as the whole world; this site runs "
+            "in realtime (real robots, a real localisation, or the simulator standing in)",
+            file=sys.stderr,
+        )
+        return 2
+    real = scenario.localisation.source != "sim"
     launch = Launch(
         scenario_path=ns.scenario,
         scenario=scenario,
         run_dir=run_dir,
         run_id=f"{scenario.name}-{stamp}-{uuid.uuid4().hex[:6]}",
-        clock=ns.clock or scenario.run.clock,
+        clock=clock,
+        connect=ns.connect,
+        site_check=SiteCheck(scenario) if real else None,
         duration_s=duration,
         gui=ns.gui,
         keyboard=ns.keyboard,
+        census=BusCensus() if ns.census else None,
         viewer_port=ns.viewer_port if ns.viewer else None,
+        priority=ns.priority,
     )
     return launch.run()

@@ -40,6 +40,8 @@ class Context:
     quick: bool
     work_dir: Path
     runs: dict[str, FleetResult] = field(default_factory=dict)
+    summary: dict[str, Any] | None = None
+    """results.json's ``"summary"`` (set by :mod:`.summary`)."""
 
     def pick(self, full: Any, quick: Any) -> Any:
         return quick if self.quick else full

@@ -130,6 +130,9 @@ class FleetOptions:
     profile_s: float = 6.0
     profile_delay_s: float = 2.0
     agent_hosts: int = 0
+    priority: str = "auto"
+    no_rrd: bool = False
+    """No process writes a recording (the telemetry-cost comparison)."""
     timeout_s: float = 900.0
 
 
@@ -180,6 +183,9 @@ def start(work_dir: Path, name: str, scenario: Path, options: FleetOptions) -> F
     argv += ["--profile-s", repr(options.profile_s)]
     argv += ["--profile-delay-s", repr(options.profile_delay_s)]
     argv += ["--agent-hosts", str(options.agent_hosts)]
+    argv += ["--priority", options.priority]
+    if options.no_rrd:
+        argv.append("--no-rrd")
     env = dict(os.environ, RERUN_ANALYTICS="0", RERUN_TELEMETRY_ENABLED="false")
     out = (run_dir / "bench_launcher.log").open("wb")
     load_before = load_text()
@@ -311,7 +317,7 @@ def _losses(log_path: Path) -> list[str]:
 
 
 def _latency(run_dir: Path) -> np.ndarray:
-    rrd = run_dir / "mocap_sim.rrd"
+    rrd = run_dir / "recording.rrd"
     if not rrd.exists():
         return np.zeros(0)
     try:

@@ -108,6 +108,7 @@ class BenchLaunch(launch.Launch):
     profile_rate_hz: int = 100
     profile_delay_s: float = 2.0
     agent_hosts: int = 0
+    no_rrd: bool = False
     observer: _Observer = field(default_factory=_Observer)
     _pids: dict[str, int] = field(default_factory=dict)
     _sampler: Sampler | None = None
@@ -121,6 +122,8 @@ class BenchLaunch(launch.Launch):
                 child.argv += self.mocap_args
             elif child.name.startswith("robot_agent_"):
                 child.argv += self.agent_args
+            if self.no_rrd:
+                child.argv.append("--no-rrd")
         if self.agent_hosts > 0:
             self._host_agents()
 
@@ -222,6 +225,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--profile-rate", type=int, default=100)
     p.add_argument("--profile-delay-s", type=float, default=2.0)
     p.add_argument("--agent-hosts", type=int, default=0, help="run the agents in N processes")
+    p.add_argument("--no-rrd", action="store_true", help="no child writes a recording")
     ns = p.parse_args(argv)
     logging.basicConfig(
         level=logging.INFO, format="%(asctime)s launcher %(levelname)s: %(message)s"
@@ -250,6 +254,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         profile_rate_hz=ns.profile_rate,
         profile_delay_s=ns.profile_delay_s,
         agent_hosts=ns.agent_hosts,
+        priority=ns.priority,
+        no_rrd=ns.no_rrd,
     )
     try:
         return run.run()

@@ -38,10 +38,10 @@ def _row(what: str, hops: int, ms: np.ndarray, floor_p50: float, chain_p50: floa
 
 
 def stages_ms(result: FleetResult) -> dict[str, np.ndarray]:
-    """Per (tick, robot), where the pose -> command time went, on the observer's wall clock:
-    mocap_sim (pose stamped -> its Tick seen), coordinator (Tick -> that robot's reference),
-    agent (reference -> command), and the whole. First arrivals only; a tick missing a piece is
-    left out."""
+    """Per (frame, robot), where the frame -> command time went, on the observer's wall clock:
+    mocap_sim (frame stamped for publication -> the frame seen), coordinator (frame -> the
+    references), agent (references -> command), and the whole. First arrivals only; a frame
+    missing a piece is left out."""
     tick_at: dict[int, int] = {}
     for t_ns, k in zip(result.tick_wall_ns.tolist(), result.tick_numbers.tolist(), strict=True):
         tick_at.setdefault(k, t_ns)
@@ -69,10 +69,10 @@ def stages_ms(result: FleetResult) -> dict[str, np.ndarray]:
 def breakdown(result: FleetResult) -> Table:
     parts = stages_ms(result)
     what = {
-        "mocap_sim": "mocap_sim: pose stamped -> Tick out (poses, odometry, Tick; 1 hop)",
-        "coordinator": "coordinator: Tick -> reference (on_tick for the line; 1 hop)",
-        "agent": "agent: reference -> command (filter, law, put; 1 hop)",
-        "total": "pose stamped -> command (the whole)",
+        "mocap_sim": "mocap_sim: frame stamped -> frame out (odometry, frame; 1 hop)",
+        "coordinator": "coordinator: frame -> references (on_frame for the line; 1 hop)",
+        "agent": "agent: references -> command (filter, law, put; 1 hop)",
+        "total": "frame stamped -> command (the whole)",
     }
     rows = []
     for key, label in what.items():
@@ -110,7 +110,7 @@ def run(ctx: Context) -> list[Table]:
     ratio, p99 = fleet_row["p50 / ping-pong"], fleet_row["p99 ms"]
     sizes = before.sizes
     notes = [
-        f"payloads: Pose {sizes['pose']} B, Reference {sizes['reference']} B, "
+        f"payloads: Frame of 4 {sizes['pose']} B, References of 4 {sizes['reference']} B, "
         f"VelocityCommand {sizes['command']} B; peer mode, loopback, deploy/zenoh/peer.json5",
         f"target p50 <= {TARGET_P50_RATIO}x raw round trip: {ratio:.1f}x -> "
         + ("met" if ratio <= TARGET_P50_RATIO else f"NOT met (by {ratio / TARGET_P50_RATIO:.1f}x)")
@@ -119,7 +119,7 @@ def run(ctx: Context) -> list[Table]:
         + ("met" if p99 <= TARGET_P99_MS else f"NOT met (by {p99 / TARGET_P99_MS:.1f}x)"),
         f"a raw zenoh echo process spends {np.median([before.echo_cpu_us, after.echo_cpu_us]):.0f}"
         " us of CPU per message it receives and puts (all its threads, /proc); "
-        f"fleet run: {rt.mocap.get('ticks', 0):.0f} ticks, "
+        f"fleet run: {rt.mocap.get('ticks', 0):.0f} frames, "
         f"{100 * rt.miss_fraction():.1f} % of commands missed their deadline, "
         f"{100 * rt.overrun_fraction():.1f} % of ticks overran; {rt.load_before} at the fleet run's start",
     ]

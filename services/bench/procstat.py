@@ -59,6 +59,26 @@ def read_machine() -> float:
     return (sum(values) - idle) / _TICKS_PER_S
 
 
+def read_cpu_times() -> tuple[int, int]:
+    """(all CPU time, stolen CPU time) of the machine since boot, in clock ticks (``/proc/stat``
+    line ``cpu``: user nice system idle iowait irq softirq steal ...)."""
+    with open("/proc/stat", encoding="ascii") as f:
+        fields = [int(v) for v in f.readline().split()[1:9]]
+    return sum(fields), fields[7]
+
+
+@dataclass
+class StealMeter:
+    """The share of CPU time the VM's host took (``steal``) between ``start`` and ``percent``."""
+
+    _t0: tuple[int, int] = field(default_factory=read_cpu_times)
+
+    def percent(self) -> float:
+        total, steal = read_cpu_times()
+        d_total = total - self._t0[0]
+        return 100.0 * (steal - self._t0[1]) / d_total if d_total > 0 else 0.0
+
+
 @dataclass
 class Sampler:
     """Samples every PID that ``pids()`` returns (name -> pid) each ``period_s``, on a thread."""

@@ -19,12 +19,30 @@ _PASS_THROUGH = ("numpy/", "scipy/", "<__array_function__", "<frozen")
 CATEGORIES: tuple[tuple[str, tuple[str, ...]], ...] = (
     # A thread whose innermost Python frame is Thread.run is in native code (zenoh's handler
     # threads block there on a channel); py-spy cannot tell blocked from busy, so it is not work.
-    ("idle", ("Condition.wait", "Event.wait", "sleep", "select", "Thread.join", "Thread.run (")),
-    ("telemetry (rerun)", ("conga/telemetry.py", "rerun")),
-    ("physics (pybullet)", ("mocap_sim/world.py", "turtlebot3.py", "pybullet")),
-    ("msgpack codec", ("conga/messages.py", "msgpack")),
+    (
+        "idle",
+        (
+            "Condition.wait",
+            "Event.wait",
+            "sleep",
+            "select",
+            "Thread.join",
+            "Thread.run (",
+            "SimpleQueue.get",
+            "Inbox.pump (",
+        ),
+    ),
+    ("telemetry (rerun)", ("services/telemetry/", "rerun")),
+    (
+        "physics (pybullet)",
+        ("simulation/world.py", "simulation/turtlebot3.py", "simulation/laikago.py", "pybullet"),
+    ),
+    ("msgpack codec", ("conga/messages.py", "msgpack", "msgspec")),
     ("zenoh put", ("_put ", ".put ", "put (", "send (", "_publish", "Driver.send")),
-    ("callback hand-off", ("common/bus.py", "threading.py")),
+    (
+        "callback hand-off",
+        ("common/mailbox.py", "common/receive.py", "common/inbox.py", "threading.py"),
+    ),
     ("logging", ("logging/",)),
     (
         "conga maths",
@@ -36,8 +54,10 @@ CATEGORIES: tuple[tuple[str, tuple[str, ...]], ...] = (
             "conga/replan.py",
             "conga/geometry.py",
             "conga/kinematics.py",
-            "mocap_sim/noise.py",
-            "mocap_sim/firmware.py",
+            "conga/coordinator/",
+            "conga/agent/",
+            "simulation/noise.py",
+            "simulation/firmware.py",
         ),
     ),
 )

@@ -24,12 +24,24 @@ from pathlib import Path
 from types import FrameType
 from typing import Any
 
-from services.bench import claim, distribution, latency, laws, lease, lockstep, rate, scale
+from services.bench import (
+    claim,
+    distribution,
+    latency,
+    laws,
+    lease,
+    lockstep,
+    rate,
+    scale,
+    summary,
+)
 from services.bench.context import Context
+from services.bench.procstat import StealMeter
 from services.bench.table import BenchError, Table, format_table, load_text
 
 Benchmark = Callable[[Context], "Table | list[Table]"]
 BENCHMARKS: dict[str, Benchmark] = {
+    summary.NAME: summary.run,
     latency.NAME: latency.run,
     rate.NAME: rate.run,
     scale.NAME: scale.run,
@@ -81,28 +93,36 @@ def run_all(names: Sequence[str], ctx: Context, out: Path, markdown: Path | None
     }
     print(f"# conga bench ({header['mode']}) {header['date']}")
     print(f"{header['machine']}; {header['load_at_start']}; work dir {ctx.work_dir}\n", flush=True)
+    # The targets table's realtime rows need the machine as quiet as it gets: it goes first.
     tables: list[Table] = []
     failed: list[str] = []
     printed: list[str] = []
     t_start = time.monotonic()
+    whole = StealMeter()
     for name in names:
         t0 = time.monotonic()
+        steal = StealMeter()
         try:
             got = BENCHMARKS[name](ctx)
         except BenchError as exc:
             failed.append(name)
             print(f"### {name}: FAILED: {exc}\n", flush=True)
             continue
+        machine_now = f"{load_text()}, CPU steal {steal.percent():.1f} % during it"
         for table in got if isinstance(got, list) else [got]:
-            table = Table(**{**table.__dict__, "wall_s": time.monotonic() - t0})
+            title = f"{table.title} [{machine_now}]"
+            table = Table(**{**table.__dict__, "title": title, "wall_s": time.monotonic() - t0})
             tables.append(table)
             text = format_table(table)
             printed.append(text)
             print(text)
             print(f"({name}: {table.wall_s:.0f} s; {load_text()})\n", flush=True)
     header["load_at_end"] = load_text()
+    header["steal_pct"] = round(whole.percent(), 2)
     header["wall_s"] = round(time.monotonic() - t_start, 1)
     doc = {**header, "failed": failed, "tables": [t.to_json() for t in tables]}
+    if ctx.summary is not None:
+        doc["summary"] = ctx.summary
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(doc, indent=2, allow_nan=False))
     if markdown is not None:

@@ -2,10 +2,11 @@
 
 Two chains run side by side (their rounds interleaved, so both see the same background load):
 
-* ``pingpong``: this process puts a Pose-sized payload, one echo process puts it back: 2 hops;
-* ``chain3``: this process -> echo A -> echo B -> this process, like Pose (mocap_sim) ->
-  Reference (coordinator) -> VelocityCommand (agent) -> mocap_sim: 3 hops, with each hop's
-  message size and publisher options (Pose: congestion BLOCK, Reference: express, command: default).
+* ``pingpong``: this process puts a Frame-sized payload, one echo process puts it back: 2 hops;
+* ``chain3``: this process -> echo A -> echo B -> this process, like Frame (mocap_sim) ->
+  References (coordinator) -> VelocityCommand (agent) -> mocap_sim: 3 hops, with each hop's
+  message size and publisher options (frame: congestion BLOCK, references: express, command:
+  default).
 
 Every process opens its session from :class:`~services.common.bus.BusConfig` (peer mode,
 ``deploy/zenoh/peer.json5``, gossip, explicit 127.0.0.1 endpoints): the echoes connect to this
@@ -35,6 +36,7 @@ import zenoh
 
 from conga import keys
 from conga.messages import BodyPose, Frame, References, RobotRef, Role, Status, VelocityCommand
+from services import priority as priority_lib
 from services.bench import procstat
 from services.bench.table import BenchError
 from services.common.receive import in_link_order
@@ -171,14 +173,21 @@ def _stop(procs: list[subprocess.Popen[bytes]]) -> None:
             p.wait()
 
 
-def measure(*, samples: int, rate_hz: float = 120.0, rounds: int = 4) -> FloorResult:
-    """``samples`` round trips of each chain (after a warm-up), in ``rounds`` interleaved rounds."""
+def measure(
+    *, samples: int, rate_hz: float = 120.0, rounds: int = 4, priority: str = "normal"
+) -> FloorResult:
+    """``samples`` round trips of each chain (after a warm-up), in ``rounds`` interleaved rounds.
+
+    ``priority`` (:func:`services.priority.resolve`'s policy): the chain's processes are raised
+    as the fleet's would be (this process as the first stage, the echoes as the coordinator and
+    the agent), so fleet and floor are compared on equal terms; this process is ordinary again
+    afterwards."""
     sizes = message_sizes()
     hub, p_pong, p_a, p_b = free_ports(4)
-    pp_out, pp_back = keys.pose(FLEET, "pp"), keys.command(FLEET, "pp")
+    pp_out, pp_back = keys.odom(FLEET, "pp"), keys.command(FLEET, "pp")
     c_out, c_mid, c_back = (
-        keys.pose(FLEET, "c3"),
-        keys.reference(FLEET, "c3"),
+        keys.frames(FLEET),
+        keys.references(FLEET),
         keys.command(FLEET, "c3"),
     )
     procs = [
@@ -186,6 +195,9 @@ def measure(*, samples: int, rate_hz: float = 120.0, rounds: int = 4) -> FloorRe
         _spawn_echo(hub, p_a, c_out, c_mid, sizes["reference"], "express"),
         _spawn_echo(hub, p_b, c_mid, c_back, sizes["command"], "default"),
     ]
+    for proc, role in zip(procs, ("robot_agent", "coordinator", "robot_agent"), strict=True):
+        priority_lib.apply(proc.pid, role, priority)
+    priority_lib.apply(os.getpid(), "mocap_sim", priority)
     try:
         with open_session(BusConfig(listen=(endpoint(hub),))) as session:
             chains = [
@@ -219,6 +231,7 @@ def measure(*, samples: int, rate_hz: float = 120.0, rounds: int = 4) -> FloorRe
                 sizes=sizes, echo_cpu_us=float(np.median(per_msg)) if per_msg else float("nan"),
             )  # fmt: skip
     finally:
+        priority_lib.restore(os.getpid())
         _stop(procs)
 
 

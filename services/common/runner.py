@@ -63,7 +63,18 @@ def common_parser(prog: str, description: str) -> argparse.ArgumentParser:
     p.add_argument("--run-id", default="adhoc", help="Rerun recording id shared by the run")
     p.add_argument("--fleet", default=DEFAULT_FLEET, help="fleet id (key prefix)")
     p.add_argument("--listen", action="append", default=[], help="zenoh endpoint to listen on")
-    p.add_argument("--connect", action="append", default=[], help="zenoh endpoint to connect to")
+    p.add_argument(
+        "--connect",
+        action="append",
+        default=[],
+        help="zenoh endpoint to connect to (the launcher's hub, or a router: with --mode client)",
+    )
+    p.add_argument(
+        "--mode",
+        choices=("peer", "client"),
+        default=None,
+        help="zenoh mode (default peer; client to join a router, nothing listens then)",
+    )
     p.add_argument("--zenoh-config", type=Path, default=None, help="JSON5 config file override")
     p.add_argument(
         "--lease-ms", type=int, default=None, help="zenoh transport lease (hung-peer detection)"
@@ -89,6 +100,7 @@ def parse_common(process: str, ns: argparse.Namespace) -> ServiceArgs:
     if not duration > 0:
         raise ScenarioError(f"--duration must be > 0, got {duration}")
     bus = BusConfig(
+        mode=ns.mode,
         listen=tuple(ns.listen),
         connect=tuple(ns.connect),
         config_file=ns.zenoh_config,

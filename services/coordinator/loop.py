@@ -1,9 +1,8 @@
 """The coordinator process: :class:`~conga.coordinator.CoordinatorCore` wired to Zenoh.
 
-Callbacks only decode and hand messages to the :class:`Mailbox`: frames, odometry and the agents'
-liveliness changes share one FIFO, filled on zenoh's receiving thread in link order; teleop
-commands have their own FIFO. Every put and every telemetry call happens in ``step`` on the loop
-thread. Each frame is checked for order (:data:`conga.freshness.FRAMES`: replays, frames far ahead
+Every subscriber (frames, odometry, teleop, the agents' liveliness) feeds one
+:class:`~services.common.inbox.Inbox` in link order; ``step`` decodes and handles each sample on
+the loop's own thread, where every put and every telemetry call happens too. Each frame is checked for order (:data:`conga.freshness.FRAMES`: replays, frames far ahead
 and strangers' streams are dropped and counted; a restarted source is followed again), computed
 at once, and answered with one References message; the path and roster follow when due, and a
 CoordinatorStatus (the fleet's clock and line for operators) ten times a second of frame time.
@@ -20,7 +19,6 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
 from typing import Any
 
 import zenoh
@@ -30,10 +28,16 @@ from conga.agent_state import AgentSnapshot
 from conga.coordinator import CoordinatorCore, FrameOutput
 from conga.coordinator.restore import from_snapshots
 from conga.freshness import FRAMES, StreamOrder, Verdict
-from conga.messages import Frame, Message, Odometry, PathMessage, TeleopCommand
+from conga.geometry import Pose2D
+from conga.liveliness_gate import LivelinessGate
+from conga.messages import Frame, Odometry, PathMessage, TeleopCommand
+from conga.scenario import Scenario
+from conga.startup import path_from_poses
+from conga.tomlcheck import ScenarioError
 from services.common.agent_query import query_agents
-from services.common.mailbox import Mailbox, RateLimitedLog
-from services.common.receive import SMALL_MESSAGE_BYTES, decoding_callback, in_link_order
+from services.common.inbox import Inbox
+from services.common.mailbox import RateLimitedLog
+from services.common.receive import SMALL_MESSAGE_BYTES, decoding_callback
 from services.common.runner import ServiceArgs
 from services.coordinator.status import StatusKeeper
 from services.telemetry import Telemetry
@@ -41,28 +45,10 @@ from services.telemetry.fleet import log_frame_output
 
 log = logging.getLogger(__name__)
 
-_INBOX = "inbox"
-_TELEOP = "teleop"
 # Deep enough for seconds of a stalled loop; a teleop command must never be pushed out.
-_FIFO_DEPTH = 65536
+_INBOX_DEPTH = 65536
 
 Query = Callable[[zenoh.Session, str, float], dict[str, AgentSnapshot]]
-
-
-@dataclass(frozen=True)
-class _Alive:
-    """An agent's liveliness token appeared or went (from the liveliness subscriber)."""
-
-    robot_id: str
-    alive: bool
-
-
-@dataclass(frozen=True)
-class _Arrived:
-    """A frame and the wall time it arrived."""
-
-    frame: Frame
-    wall_s: float
 
 
 class CoordinatorLoop:
@@ -77,8 +63,16 @@ class CoordinatorLoop:
         fleet: str,
         query: Query = query_agents,
         wall_clock_s: Callable[[], float] = time.monotonic,
+        measured_start: Scenario | None = None,
     ) -> None:
         self.core = core
+        self._measured_start = measured_start
+        """A site without a simulator: the line starts where the robots are first measured
+        (until then ``core`` is a placeholder and no references go out)."""
+        self._seen: dict[str, Pose2D] = {}
+        self._alive_now: dict[str, bool] = {}
+        self._gate = LivelinessGate()  # the router's loss is not every agent's death
+        self._early_teleop: list[TeleopCommand] = []
         self.restored = False
         """Whether start() took over a running fleet (agents held a path)."""
         self._query = query
@@ -86,11 +80,10 @@ class CoordinatorLoop:
         self._telemetry = telemetry
         self._fleet = keys.check_id(fleet, "fleet id")
         self._wall_s = wall_clock_s
-        self._mailbox = Mailbox(fifo_depth=_FIFO_DEPTH)
+        self._inbox = Inbox(max_queued=_INBOX_DEPTH)
         self._problems = RateLimitedLog(log)
         self._frames = StreamOrder(FRAMES)
         self._status = StatusKeeper(core.cfg.status_period_s)
-        self._version = 0
         self._declared: list[Any] = []
         self._references_pub: zenoh.Publisher | None = None
         self._path_pub: zenoh.Publisher | None = None
@@ -112,8 +105,17 @@ class CoordinatorLoop:
     def start(self) -> None:
         s, f = self._session, self._fleet
         self._declared.append(
-            s.liveliness().declare_subscriber(keys.all_alive(f), self._on_alive, history=True)
+            s.liveliness().declare_subscriber(
+                keys.all_alive(f), self._inbox.callback(self._on_alive), history=True
+            )
         )
+        info = getattr(s, "info", None)  # a test's fake session has no router to lose
+        if info is not None:
+            self._declared.append(
+                info.declare_transport_events_listener(
+                    self._inbox.callback(self._on_transport), history=True
+                )
+            )
         self._restore()
         # BLOCK, not the default DROP: under CPU load a dropped reference stalls every agent (and
         # the lockstep clock with them) for their wait budget; a put that waits costs less.
@@ -124,31 +126,35 @@ class CoordinatorLoop:
         self._path_pub = s.declare_publisher(keys.path(f), congestion_control=block)
         self._roster_pub = s.declare_publisher(keys.roster(f), congestion_control=block)
         self._status_pub = s.declare_publisher(keys.coordinator_status(f))
-        inbox, problems = self._push_inbox, self._problems
+        inbox, problems = self._inbox, self._problems
         small = {"max_bytes": SMALL_MESSAGE_BYTES}
         self._declared += [
-            s.declare_subscriber(
-                keys.frames(f),
-                in_link_order(decoding_callback(Frame, self._on_frame, problems, **small)),
+            inbox.subscribe(
+                s, keys.frames(f), decoding_callback(Frame, self._on_frame, problems, **small)
             ),
             *(
                 [
-                    s.declare_subscriber(
+                    inbox.subscribe(
+                        s,
                         keys.all_odom(f),
-                        in_link_order(
-                            decoding_callback(Odometry, inbox, problems, robot_key=True, **small)
+                        decoding_callback(
+                            Odometry, self._on_odometry, problems, robot_key=True, **small
                         ),
                     )
                 ]
                 if self.core.cfg.filters_poses
                 else []
             ),
-            s.declare_subscriber(
+            inbox.subscribe(
+                s,
                 keys.teleop(f),
-                decoding_callback(TeleopCommand, self._push_teleop, problems, **small),
+                decoding_callback(TeleopCommand, self._on_teleop, problems, **small),
             ),
         ]
-        if not self.restored:  # a restored core publishes both at its first frame, stamped then
+        if self.restored:
+            self._measured_start = None  # the running fleet's path, not a new one
+        if not self.restored and self._measured_start is None:
+            # a restored core publishes both at its first frame; a site's once it has a path
             self._telemetry.set_time(0)
             self._publish_path(self.core.path_message(), changed=True)
             self._publish_roster(self.core.roster_message().encode())
@@ -190,32 +196,59 @@ class CoordinatorLoop:
         )
 
     def step(self, timeout_s: float) -> bool:
-        self._version = self._mailbox.wait(self._version, timeout_s)
-        now_s = self._wall_s()
-        for cmd in self._mailbox.drain(_TELEOP):
-            why = self.core.on_teleop(cmd, now_s=now_s)
-            if why is None:
-                log.info(
-                    "teleop %s %s queued for t=%.3f s", cmd.kind, cmd.value, cmd.stamp_ns * 1e-9
-                )
-            else:
-                self._problems.warning(
-                    why, "dropped a teleop command (%s seq %d): %s", cmd.source, cmd.seq, why
-                )
-        for msg in self._mailbox.drain(_INBOX):
-            if isinstance(msg, _Alive):
-                if not self.core.on_alive(msg.robot_id, msg.alive):
-                    self._problems.warning("alive", "liveliness of unknown robot %r", msg.robot_id)
-            elif isinstance(msg, _Arrived):
-                self._frame(msg)
-            elif isinstance(msg, Odometry) and not self.core.on_odometry(msg):
-                self._problems.warning("odometry", "dropped odometry of robot %r", msg.robot_id)
+        self._inbox.pump(timeout_s)
+        self._release_tokens(at_frame=False)
         return True
 
-    def _frame(self, arrived: _Arrived) -> None:
-        frame = arrived.frame
+    def _release_tokens(self, *, at_frame: bool) -> None:
+        """Agents' token DELETEs the gate no longer holds go to the core (a lost router's stay)."""
+        for robot in self._gate.due(self._wall_s(), at_frame=at_frame):
+            self._tell_alive(robot, False)
+
+    def _on_teleop(self, cmd: TeleopCommand) -> None:
+        if self._measured_start is not None:
+            self._early_teleop.append(cmd)  # offered to the real core when it exists
+        why = self.core.on_teleop(cmd, now_s=self._wall_s())
+        if why is None:
+            log.info("teleop %s %s queued for t=%.3f s", cmd.kind, cmd.value, cmd.stamp_ns * 1e-9)
+        else:
+            self._problems.warning(
+                why, "dropped a teleop command (%s seq %d): %s", cmd.source, cmd.seq, why
+            )
+
+    def _on_odometry(self, msg: Odometry) -> None:
+        if not self.core.on_odometry(msg):
+            self._problems.warning("odometry", "dropped odometry of robot %r", msg.robot_id)
+
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        try:
+            robot = keys.robot_from_key(str(sample.key_expr))
+        except ValueError:
+            self._problems.warning("alive", "liveliness on a bad key %s", sample.key_expr)
+            return
+        alive = sample.kind == zenoh.SampleKind.PUT
+        self._alive_now[robot] = alive
+        if self._gate.token(robot, alive, self._wall_s()):
+            self._tell_alive(robot, alive)
+
+    def _tell_alive(self, robot: str, alive: bool) -> None:
+        if not self.core.on_alive(robot, alive):
+            self._problems.warning("alive", "liveliness of unknown robot %r", robot)
+
+    def _on_transport(self, event: Any) -> None:
+        if event.transport.whatami != zenoh.WhatAmI.ROUTER:
+            return
+        up = event.kind == zenoh.SampleKind.PUT
+        self._gate.router(str(event.transport.zid), up, self._wall_s())
+        if self._gate.cut_off:
+            log.warning("lost the router: the agents' tokens went with it, not the agents")
+        elif up:
+            log.info("router %s connected", event.transport.zid)
+
+    def _on_frame(self, frame: Frame) -> None:
+        arrived_s = self._wall_s()
         verdict = self._frames.offer(
-            (frame.source, frame.epoch), frame.frame, frame.stamp_ns, self._wall_s()
+            (frame.source, frame.epoch), frame.frame, frame.stamp_ns, arrived_s
         )
         if verdict is not Verdict.ACCEPT:
             self._problems.warning(
@@ -225,16 +258,47 @@ class CoordinatorLoop:
                 self._frames.number,
             )  # fmt: skip
             return
+        self._release_tokens(at_frame=True)
+        if self._measured_start is not None and not self._start_from(frame):
+            return
         started = time.perf_counter()
         out = self.core.on_frame(frame)
         self._publish(out)
         self._status.frame_done(
             stamp_ns=frame.stamp_ns,
-            arrived_s=arrived.wall_s,
+            arrived_s=arrived_s,
             done_s=self._wall_s(),
             compute_s=time.perf_counter() - started,
         )
         self._publish_status(frame)
+
+    def _start_from(self, frame: Frame) -> bool:
+        """A site's line starts from the robots' measured poses: once every robot has been seen
+        (and they stand in line order), the real core replaces the placeholder."""
+        scenario = self._measured_start
+        assert scenario is not None
+        for body in frame.bodies:
+            if body.valid and body.robot_id in self.core.cfg.robot_ids:
+                self._seen[body.robot_id] = Pose2D(body.x_m, body.y_m, body.theta_rad)
+        try:
+            path, s_lead = path_from_poses(scenario, self._seen)
+        except ScenarioError as exc:
+            self._problems.warning("start", "waiting to start the line: %s", exc)
+            return False
+        old = self.core
+        self.core = CoordinatorCore(old.cfg, path, s_lead, epoch=old.epoch)
+        self._measured_start = None
+        for rid, alive in self._alive_now.items():
+            self.core.on_alive(rid, alive)
+        for cmd in self._early_teleop:
+            self.core.on_teleop(cmd, now_s=self._wall_s())
+        self._early_teleop.clear()
+        self._publish_path(self.core.path_message(), changed=True)
+        log.info(
+            "line starts where the robots stand: path s 0..%.2f m, leader %s at s %.2f m",
+            path.s_end_m, self.core.order[0], s_lead,
+        )  # fmt: skip
+        return True
 
     def close(self) -> None:
         """Withdraw the liveliness token first, so agents and mocap_sim notice at once."""
@@ -244,6 +308,7 @@ class CoordinatorLoop:
         for sub in self._declared:
             sub.undeclare()
         self._declared.clear()
+        self._inbox.drain()  # nothing handled after close
         for pub in (self._references_pub, self._path_pub, self._roster_pub, self._status_pub):
             if pub is not None:
                 pub.undeclare()
@@ -253,25 +318,6 @@ class CoordinatorLoop:
             self._frames_done,
             self.problem_counts(),
         )
-
-    # --- callbacks (zenoh threads: hand over, never block) ----------------------------------------
-
-    def _on_frame(self, frame: Frame) -> None:
-        self._mailbox.push(_INBOX, _Arrived(frame, self._wall_s()))
-
-    def _push_inbox(self, msg: Message) -> None:
-        self._mailbox.push(_INBOX, msg)
-
-    def _push_teleop(self, msg: TeleopCommand) -> None:
-        self._mailbox.push(_TELEOP, msg)
-
-    def _on_alive(self, sample: zenoh.Sample) -> None:
-        try:
-            robot = keys.robot_from_key(str(sample.key_expr))
-        except ValueError:
-            self._problems.warning("alive", "liveliness on a bad key %s", sample.key_expr)
-            return
-        self._mailbox.push(_INBOX, _Alive(robot, sample.kind == zenoh.SampleKind.PUT))
 
     # --- loop thread --------------------------------------------------------------------------------
 
@@ -317,5 +363,9 @@ class CoordinatorLoop:
 
 def build(args: ServiceArgs, session: zenoh.Session, telemetry: Telemetry) -> CoordinatorLoop:
     """The factory :func:`services.common.runner.run_service` calls."""
-    core = CoordinatorCore.from_scenario(args.scenario, epoch=time.time_ns())
-    return CoordinatorLoop(core=core, session=session, telemetry=telemetry, fleet=args.fleet)
+    scenario = args.scenario
+    core = CoordinatorCore.from_scenario(scenario, epoch=time.time_ns())
+    measured = scenario if scenario.localisation.source != "sim" else None
+    return CoordinatorLoop(
+        core=core, session=session, telemetry=telemetry, fleet=args.fleet, measured_start=measured
+    )

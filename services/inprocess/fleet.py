@@ -72,6 +72,7 @@ def run(
     try:
         tel.log_scene({r.robot_id: r.kind for r in scenario.robots})
         started = time.perf_counter()
+        cpu_started = time.process_time()
         commands: dict[str, tuple[float, float]] = {}
         for k in range(end_tick):
             stamp_ns = k * dt_ns
@@ -85,7 +86,7 @@ def run(
                     odom.stamp_ns, (odom.x_m, odom.y_m, odom.theta_rad), epoch=odom.epoch
                 )
             commands = {}
-            for frame in maker.frames(k, model.step(k, truths)):
+            for frame in maker.frames(k, model.step(k, truths), model.frames_due):
                 out = coordinator.on_frame(frame)
                 log_frame_output(tel, out)
                 refs = out.references
@@ -106,6 +107,7 @@ def run(
                 tel.log_truth(rid, x, y, th)
             plant.advance(k, commands)
         wall_s = time.perf_counter() - started
+        cpu_s = time.process_time() - cpu_started
     finally:
         plant.close()
         tel.close()
@@ -115,6 +117,8 @@ def run(
     metrics["inprocess"] = {
         "law": law or "scenario",
         "wall_s": wall_s,
+        "cpu_s": cpu_s,
+        "frames": end_tick,
         "real_time_factor": end_tick * dt_ns / NS_PER_S / wall_s,
     }
     return metrics

@@ -34,11 +34,13 @@ from conga import entities, events, keys
 from conga.geometry import Pose2D
 from conga.messages import DecodeError, FaultEvent, Frame, VelocityCommand
 from conga.scenario import CLOCKS, Scenario
-from services.common.mailbox import Mailbox, RateLimitedLog
+from services.common.inbox import Inbox
+from services.common.mailbox import RateLimitedLog
 from services.common.receive import SMALL_MESSAGE_BYTES, decoding_callback
 from services.mocap_sim import fault_events
 from services.mocap_sim.commands import Arrived, CommandIntake
 from services.mocap_sim.config import MocapSimConfig
+from services.mocap_sim.standin import RosStandIn
 from services.simulation.frames import FrameMaker
 from services.simulation.noise import NS_PER_S, MocapModel, NoiseConfig
 from services.simulation.plant import Plant
@@ -48,10 +50,6 @@ from services.telemetry import Telemetry
 log = logging.getLogger(__name__)
 
 PROCESS = "mocap_sim"
-_COMMANDS = "commands"
-_FAULTS = "faults"
-_ALIVE = "alive/"
-_COORDINATOR = "coordinator"
 
 
 class MocapSimError(RuntimeError):
@@ -106,6 +104,11 @@ class MocapSimLoop:
     ) -> None:
         check_supported(scenario)
         self._clock = clock or scenario.run.clock
+        if scenario.sim.stand_in and self._clock != "realtime":
+            raise MocapSimError(
+                "[sim] stand_in: the simulator stands in for ROS 2 robots in realtime only "
+                "(their commands name no frame for a lockstep clock); use --clock realtime"
+            )
         if self._clock not in CLOCKS:
             raise MocapSimError(f"clock must be one of {', '.join(CLOCKS)}, got {self._clock!r}")
         duration = scenario.run.duration_s if duration_s is None else duration_s
@@ -124,12 +127,16 @@ class MocapSimLoop:
         )
         self._epoch = time.time_ns()
         self._maker = FrameMaker(self._ids, dt_ns=self._dt_ns, epoch=self._epoch)
-        self._mailbox = Mailbox(fifo_depth=4096)
+        self._inbox = Inbox(max_queued=4096)
+        self._alive: dict[str, bool] = {}
+        self._coordinator_alive = False
+        self._fault_queue: list[FaultEvent] = []
         self._problems = RateLimitedLog(log)
         self._intake = CommandIntake(self._ids, self._problems)
         self._plant: Plant | None = None
         self._declared: list[zenoh.Subscriber[None]] = []
         self._frames_pub: zenoh.Publisher | None = None
+        self._standin: RosStandIn | None = None
         self._odom_pubs: dict[str, zenoh.Publisher] = {}
         # clock state
         self._tick: int | None = None
@@ -277,6 +284,9 @@ class MocapSimLoop:
         for pub in (self._frames_pub, *self._odom_pubs.values()):
             if pub is not None:
                 pub.undeclare()
+        if self._standin is not None:
+            self._standin.close()
+            self._standin = None
         self._frames_pub = None
         self._odom_pubs.clear()
         if self._plant is not None:
@@ -295,13 +305,21 @@ class MocapSimLoop:
                 keys.odom(fleet, rid), congestion_control=block, express=True
             )
         live = session.liveliness()
+        if self._scenario.sim.stand_in:
+            self._standin = RosStandIn(session, self._scenario, self._problems)
+        inbox = self._inbox
         self._declared += [
-            session.declare_subscriber(keys.all_commands(fleet), self._on_command),
-            live.declare_subscriber(keys.all_alive(fleet), self._on_agent_alive, history=True),
+            inbox.subscribe(session, keys.all_commands(fleet), self._on_command),
             live.declare_subscriber(
-                keys.coordinator_alive(fleet), self._on_coordinator_alive, history=True
+                keys.all_alive(fleet), inbox.callback(self._on_agent_alive), history=True
             ),
-            session.declare_subscriber(
+            live.declare_subscriber(
+                keys.coordinator_alive(fleet),
+                inbox.callback(self._on_coordinator_alive),
+                history=True,
+            ),
+            inbox.subscribe(
+                session,
                 keys.faults(fleet),
                 decoding_callback(
                     FaultEvent, self._on_fault, self._problems, max_bytes=SMALL_MESSAGE_BYTES
@@ -309,7 +327,7 @@ class MocapSimLoop:
             ),
         ]
 
-    # zenoh callbacks: decode, count, hand over; never block
+    # inbox deliveries (on the loop thread, in link order)
 
     def _on_command(self, sample: zenoh.Sample) -> None:
         arrival_ns = time.time_ns()
@@ -325,27 +343,29 @@ class MocapSimLoop:
                 "garbage", "dropped a command for %r on %s's key", cmd.robot_id, robot
             )
             return
-        self._mailbox.push(_COMMANDS, Arrived(command=cmd, wall_ns=arrival_ns))
+        samples = len(self._intake.latency_ms)
+        self._intake.offer(Arrived(command=cmd, wall_ns=arrival_ns), time.monotonic())
+        for latency_ms in self._intake.latency_ms[samples:]:
+            self._telemetry.log_scalar(entities.LATENCY, latency_ms)
 
     def _on_fault(self, event: FaultEvent) -> None:
         self._fault_events += 1
-        self._mailbox.push(_FAULTS, event)
+        self._fault_queue.append(event)
 
     def _on_agent_alive(self, sample: zenoh.Sample) -> None:
         try:
             robot = keys.robot_from_key(str(sample.key_expr))
         except ValueError:
             return
-        self._mailbox.put_latest(_ALIVE + robot, sample.kind == zenoh.SampleKind.PUT)
+        self._alive[robot] = sample.kind == zenoh.SampleKind.PUT
 
     def _on_coordinator_alive(self, sample: zenoh.Sample) -> None:
-        self._mailbox.put_latest(_COORDINATOR, sample.kind == zenoh.SampleKind.PUT)
+        self._coordinator_alive = sample.kind == zenoh.SampleKind.PUT
 
     # -- clock ---------------------------------------------------------------------------------
 
     def _live_agents(self) -> set[str]:
-        alive = self._mailbox.snapshot(_ALIVE)
-        live = {rid for rid in self._ids if alive.get(_ALIVE + rid)}
+        live = {rid for rid in self._ids if self._alive.get(rid)}
         for rid in sorted(live ^ self._live):
             change = "alive" if rid in live else "gone"
             log.info("agent %s %s", rid, change)
@@ -356,10 +376,10 @@ class MocapSimLoop:
     def _wait_ready(self, step_end_s: float) -> bool:
         """Before tick 0: wait for the coordinator and every agent (or the startup timeout)."""
         give_up_s = self._start_wall_s + self._cfg.startup_timeout_s
-        version = self._mailbox.wait(-1, 0.0)
+        self._inbox.drain()
         while True:
             missing = sorted(set(self._ids) - self._live_agents())
-            if not self._mailbox.latest(_COORDINATOR):
+            if not self._coordinator_alive:
                 missing.insert(0, "coordinator")
             if not missing:
                 log.info("coordinator and %d agents alive: starting", len(self._ids))
@@ -376,7 +396,7 @@ class MocapSimLoop:
                 log.info("waiting for liveliness of %s", ", ".join(missing))
             if now >= step_end_s:
                 return False
-            version = self._mailbox.wait(version, min(step_end_s, give_up_s) - now)
+            self._inbox.pump(min(step_end_s, give_up_s) - now)
 
     def _wait_commands(self, step_end_s: float) -> bool:
         """True when tick k may end: every answer in (lockstep), or its time is up."""
@@ -388,7 +408,6 @@ class MocapSimLoop:
         tick_end_s = (
             self._tick_wall_s + self._cfg.lockstep_timeout_s if lockstep else self._deadline_wall_s
         )
-        version = self._mailbox.wait(-1, 0.0)
         while True:
             self._drain()
             live = self._live_agents()
@@ -402,7 +421,7 @@ class MocapSimLoop:
                 return True
             if now >= step_end_s:
                 return False
-            version = self._mailbox.wait(version, min(step_end_s, tick_end_s) - now)
+            self._inbox.pump(min(step_end_s, tick_end_s) - now)
 
     def _count_lost(self) -> None:
         frame = -1 if self._frame is None else self._frame.frame
@@ -412,17 +431,19 @@ class MocapSimLoop:
                 self._telemetry.log_event("clock", f"lost command {rid} frame {frame}")
 
     def _drain(self) -> None:
-        now_s = time.monotonic()
-        samples = len(self._intake.latency_ms)
-        for arrived in self._mailbox.drain(_COMMANDS):
-            self._intake.offer(arrived, now_s)
-        for latency_ms in self._intake.latency_ms[samples:]:
-            self._telemetry.log_scalar(entities.LATENCY, latency_ms)
+        """Handle everything that came (commands, liveliness, fault events), without waiting."""
+        self._inbox.drain()
+
+    def drain_inputs(self) -> None:
+        """Handle what came (counted in :meth:`stats`) without moving the clock."""
+        self._drain()
 
     def _advance(self) -> None:
         """Apply the commands at t_k and step physics to t_{k+1}."""
         assert self._tick is not None and self._plant is not None
         commands = self._intake.to_apply(self._clock == "lockstep")
+        if self._standin is not None:
+            commands.update(self._standin.commands())
         for rid in self._plant.advance(self._tick, commands):
             log.info("%s: no command for 0.5 s, firmware stopped the wheels", rid)
             self._telemetry.log_event("fault", f"{rid} firmware command timeout: stopped")
@@ -441,11 +462,18 @@ class MocapSimLoop:
         # What the fleet needs (the bases' odometry, then the frames) goes out first; telemetry,
         # for the recording only, after it: off every command's path.
         odometry = self._plant.odometry(k)
-        for odom in odometry:
-            self._odom_pubs[odom.robot_id].put(odom.encode())
-        frames = self._maker.frames(k, self._model.step(k, truths))
+        standin = self._standin
+        if standin is not None:
+            standin.publish_odometry(odometry)
+        else:
+            for odom in odometry:
+                self._odom_pubs[odom.robot_id].put(odom.encode())
+        frames = self._maker.frames(k, self._model.step(k, truths), self._model.frames_due)
         for frame in frames:
-            self._frames_pub.put(frame.encode())
+            if standin is not None and standin.publishes_poses:
+                standin.publish_poses(frame)
+            else:
+                self._frames_pub.put(frame.encode())
         self._mark_published(k, frames)
         for frame in frames:
             for body in frame.bodies:
@@ -456,7 +484,8 @@ class MocapSimLoop:
 
     def _apply_faults(self, stamp_ns: int) -> None:
         """Schedule the FaultEvents that came in; start those due at this tick."""
-        for event in self._mailbox.drain(_FAULTS):
+        events_in, self._fault_queue = self._fault_queue, []
+        for event in events_in:
             try:
                 fault = fault_events.parse(event, frozenset(self._ids))
             except fault_events.FaultEventError as exc:
@@ -490,7 +519,9 @@ class MocapSimLoop:
         if frames:
             self._frame = frames[-1]
             self._frames += len(frames)
-            self._intake.published(frames[-1], self._live_agents(), time.time_ns())
+            # ROS 2 robots' commands name no frame: nothing is owed by them (no deadline count).
+            live = set() if self._standin is not None else self._live_agents()
+            self._intake.published(frames[-1], live, time.time_ns())
         dt_s = self._dt_ns / NS_PER_S
         if k == 0:
             self._telemetry.log_event("clock", f"tick 0: agents {sorted(self._live)}")

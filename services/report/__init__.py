@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from conga.scenario import load
-from services.report.extract import ReportError
+from services.report.extract import ReportError, normalised
 from services.report.metrics import compute_metrics
 from services.report.plots import plot
 from services.report.table import format_table, json_safe
@@ -34,7 +34,7 @@ def report(run_dir: Path, *, clock: str | None = None) -> dict[str, Any]:
     scenario = load(scenario_file)
     meta_file = run_dir / "run.json"
     meta = json.loads(meta_file.read_text()) if meta_file.exists() else {}
-    rec = read_recording(rrd)
+    rec = normalised(read_recording(rrd))
     metrics = compute_metrics(
         rec, scenario, clock or meta.get("clock", scenario.run.clock), meta.get("faults", [])
     )

@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -11,7 +12,7 @@ import numpy as np
 from conga import entities, events
 from conga.metrics import align, tracking_errors
 from conga.scenario import Scenario
-from services.telemetry import RecordingData
+from services.telemetry import UNTIMED_NS, RecordingData
 
 NS = 1e-9
 
@@ -153,3 +154,19 @@ def poses_all(rec: RecordingData, ids: tuple[str, ...]) -> dict[str, tuple[np.nd
         if source is not None:
             out[rid] = xyt(rec, rid, source)  # type: ignore[arg-type]
     return out
+
+
+def normalised(rec: RecordingData) -> RecordingData:
+    """The recording with its times counted from the run's start: the first reference the
+    coordinator sent (a simulated run starts at 0 anyway; a real site's clock is UNIX time)."""
+    starts = [
+        int(rec.series_by_entity[e][0][0])
+        for e in rec.series_by_entity
+        if "/reference/" in e and len(rec.series_by_entity[e][0])
+    ]
+    origin = min(starts, default=0)
+    if origin == 0:
+        return rec
+    series = {e: (t - origin, v) for e, (t, v) in rec.series_by_entity.items()}
+    events = tuple((t - origin if t != UNTIMED_NS else t, e, x) for t, e, x in rec.events)
+    return dataclasses.replace(rec, series_by_entity=series, events=events)

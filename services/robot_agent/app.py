@@ -8,12 +8,14 @@ from collections.abc import Sequence
 
 import zenoh
 
+from conga import ros2
 from conga.control import LAWS
-from conga.scenario import ScenarioError, load
+from conga.scenario import Scenario, ScenarioError, load
+from services.common.inbox import Inbox
 from services.common.mailbox import RateLimitedLog
 from services.common.runner import ServiceArgs, common_parser, run_service
 from services.robot_agent.config import AgentConfigError, ServiceConfig, from_scenario
-from services.robot_agent.drivers import DRIVERS, DriverSettings
+from services.robot_agent.drivers import DRIVERS, DriverSettings, Ros2Settings
 from services.robot_agent.service import AgentService
 from services.telemetry import Telemetry
 
@@ -30,7 +32,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="command zero when the measurement or reference is older than this (frame time)",
     )
     p.add_argument("--law", choices=sorted(LAWS), default=None, help="override the robot's law")
-    p.add_argument("--driver", choices=sorted(DRIVERS), default="sim", help="actuator driver")
+    p.add_argument(
+        "--driver",
+        choices=sorted(DRIVERS),
+        default=None,
+        help="the robot's driver (default: its driver in the scenario)",
+    )
     p.add_argument(
         "--reference-wait-s",
         type=float,
@@ -41,8 +48,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--watchdog-s",
         type=float,
-        default=0.25,
-        help="wall seconds without frames or references before the robot is sent zero",
+        default=None,
+        help="wall seconds without frames or references before the robot is sent zero "
+        "(default: 0.25 in realtime, 1.0 in lockstep)",
     )
     return p
 
@@ -65,11 +73,19 @@ def config_from(ns: argparse.Namespace) -> ServiceConfig:
     )
 
 
-def make_service(args: ServiceArgs, session: zenoh.Session, telemetry: Telemetry) -> AgentService:
+def make_service(
+    args: ServiceArgs,
+    session: zenoh.Session,
+    telemetry: Telemetry,
+    *,
+    inbox: Inbox | None = None,
+) -> AgentService:
+    """``inbox``: share one with other agents of this process (default: its own)."""
     cfg = config_from(args.extra)
     problems = RateLimitedLog(logging.getLogger("services.robot_agent.service"))
-    settings = DriverSettings(fleet=args.fleet, robot_id=cfg.robot_id, limits=cfg.agent.limits)
-    driver = DRIVERS[cfg.driver](session, settings, problems)
+    settings = driver_settings(args.scenario, cfg, args.fleet)
+    inbox = inbox or Inbox()
+    driver = DRIVERS[cfg.driver](session, settings, problems, inbox)
     return AgentService(
         cfg,
         fleet=args.fleet,
@@ -77,7 +93,21 @@ def make_service(args: ServiceArgs, session: zenoh.Session, telemetry: Telemetry
         telemetry=telemetry,
         driver=driver,
         problems=problems,
+        inbox=inbox,
     )
+
+
+def driver_settings(scenario: Scenario, cfg: ServiceConfig, fleet: str) -> DriverSettings:
+    """What the robot's driver needs: its limits, and for a ROS 2 robot how to reach it."""
+    spec = scenario.robot(cfg.robot_id)
+    ros = None
+    if cfg.driver == "ros2":
+        r = scenario.ros2
+        wire = ros2.Wire(distro=r.distro, transport=r.transport, domain_id=r.domain_id)  # type: ignore[arg-type]
+        ros = Ros2Settings(
+            wire=wire, namespace=spec.namespace, endpoint=spec.endpoint or r.endpoint
+        )
+    return DriverSettings(fleet=fleet, robot_id=cfg.robot_id, limits=cfg.agent.limits, ros2=ros)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -17,6 +17,10 @@ LOCKSTEP_WAIT_S = 0.5
 """Lockstep: wall time to wait for a frame's references (the clock waits for every command)."""
 REALTIME_WAIT_SHARE = 0.5
 """Realtime: wait at most this share of a frame period for a frame's references."""
+REALTIME_WATCHDOG_S = 0.25
+"""Realtime: zero within this of the last frame or references (the issue's bar is 0.3 s)."""
+LOCKSTEP_WATCHDOG_S = 1.0
+"""Lockstep: longer than a lockstep wait for references, so waiting is not taken for a stop."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -63,8 +67,8 @@ def from_scenario(
     stale_s: float = 0.2,
     law: str | None = None,
     reference_wait_s: float | None = None,
-    watchdog_s: float = 0.25,
-    driver: str = "sim",
+    watchdog_s: float | None = None,
+    driver: str | None = None,
 ) -> ServiceConfig:
     """The agent of ``robot_id`` in ``scenario``; raise AgentConfigError a person can act on."""
     try:
@@ -75,9 +79,11 @@ def from_scenario(
     if reference_wait_s is None:
         period = 1.0 / scenario.mocap.rate_hz
         reference_wait_s = LOCKSTEP_WAIT_S if clock == "lockstep" else REALTIME_WAIT_SHARE * period
+    if watchdog_s is None:
+        watchdog_s = LOCKSTEP_WATCHDOG_S if clock == "lockstep" else REALTIME_WATCHDOG_S
     return ServiceConfig(
         agent=agent,
-        driver=driver,
+        driver=scenario.robot(robot_id).driver if driver is None else driver,
         clock=clock,
         reference_wait_s=reference_wait_s,
         watchdog_s=watchdog_s,

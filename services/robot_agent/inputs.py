@@ -1,6 +1,6 @@
 """Which inputs the agent uses: replayed, duplicated, foreign and implausible messages stop here.
 
-Zenoh callbacks offer each decoded message with its arrival (wall) time; :class:`AgentInputs`
+The agent's loop offers each decoded message with its arrival (wall) time; :class:`AgentInputs`
 keeps it (the loop reads the newest from here) or returns why not, for the agent's rate-limited,
 counted log. Rules:
 
@@ -13,7 +13,8 @@ counted log. Rules:
   this robot's reference are not this robot's concern (counted, dropped).
 * ``PathMessage`` and ``Roster`` are only stored (for a restarted coordinator's state query),
   and only those of the coordinator whose references are followed (same epoch; before the first
-  references, any, until the references say whose), newest first.
+  references, any, until the references say whose), newest first, and not implausibly far
+  ahead of the held one (:data:`MAX_AHEAD`).
 
 Messages are authenticated by nobody (issue [4/4] adds that): a well-formed forgery of the current
 frame cannot be told apart from the real thing, so these rules stop replays, garbage and the
@@ -31,6 +32,10 @@ from conga.messages import Frame, PathMessage, References, RobotRef, Roster
 NOT_MINE = "not_mine"
 OTHER_COORDINATOR = "other_coordinator"
 OLD_MESSAGE = "old_message"
+AHEAD_MESSAGE = "ahead_message"
+MAX_AHEAD = 100_000
+"""How far a path's or roster's seq (or path id) may move past the held one in one message: the
+coordinator counts them one by one, and an agent misses few."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -85,6 +90,12 @@ class AgentInputs:
         with self._lock:
             return self._roster
 
+    def forget_frame(self) -> None:
+        """Drop the held frame (the frames were unsubscribed); their order is kept, so frames
+        subscribed again later go on from the same stream."""
+        with self._lock:
+            self._frame = None
+
     def offer_frame(self, msg: Frame, wall_s: float) -> str | None:
         """None if ``msg`` is now the newest frame, else why it was dropped."""
         with self._lock:
@@ -100,7 +111,10 @@ class AgentInputs:
             mine = msg.of(self._robot_id)
             if mine is None:
                 return NOT_MINE
-            verdict = self._refs.offer(msg.epoch, msg.seq, msg.stamp_ns, wall_s)
+            # One stream per coordinator run and frame source run: a restarted localisation
+            # (its stamps may start again) is followed again like a restarted coordinator.
+            stream = (msg.epoch, msg.frame_source, msg.frame_epoch)
+            verdict = self._refs.offer(stream, msg.seq, msg.stamp_ns, wall_s)
             if verdict is not Verdict.ACCEPT:
                 return f"references_{verdict}"
             if self._path is not None and self._path.epoch != msg.epoch:
@@ -110,30 +124,40 @@ class AgentInputs:
             self._references = HeldReferences(references=msg, mine=mine, wall_s=wall_s)
             return None
 
+    @property
+    def _coordinator(self) -> int | None:
+        """The epoch of the coordinator whose references are followed (None: none yet)."""
+        stream = self._refs.epoch
+        return None if stream is None else stream[0]  # type: ignore[index,no-any-return]
+
     def offer_path(self, msg: PathMessage) -> str | None:
         with self._lock:
-            if self._refs.epoch is not None and msg.epoch != self._refs.epoch:
+            if self._coordinator is not None and msg.epoch != self._coordinator:
                 return OTHER_COORDINATOR
             held = self._path
-            if (
-                held is None
-                or held.epoch != msg.epoch
-                or (msg.path_id, msg.seq)
-                > (
-                    held.path_id,
-                    held.seq,
-                )
-            ):
-                self._path = msg
-                return None
-            return OLD_MESSAGE
+            if held is not None and held.epoch == msg.epoch:
+                if (msg.path_id, msg.seq) <= (held.path_id, held.seq):
+                    return OLD_MESSAGE
+                if _far_ahead(msg.seq, held.seq) or _far_ahead(msg.path_id, held.path_id):
+                    return AHEAD_MESSAGE
+            self._path = msg
+            return None
 
     def offer_roster(self, msg: Roster) -> str | None:
         with self._lock:
-            if self._refs.epoch is not None and msg.epoch != self._refs.epoch:
+            if self._coordinator is not None and msg.epoch != self._coordinator:
                 return OTHER_COORDINATOR
             held = self._roster
-            if held is None or held.epoch != msg.epoch or msg.seq > held.seq:
-                self._roster = msg
-                return None
-            return OLD_MESSAGE
+            if held is not None and held.epoch == msg.epoch:
+                if msg.seq <= held.seq:
+                    return OLD_MESSAGE
+                if _far_ahead(msg.seq, held.seq):
+                    return AHEAD_MESSAGE
+            self._roster = msg
+            return None
+
+
+def _far_ahead(counter: int, held: int) -> bool:
+    """A path or roster counter implausibly far past the held one (a forgery would otherwise be
+    kept, and every genuine message after it dropped as old)."""
+    return counter - held > MAX_AHEAD

@@ -1,13 +1,20 @@
 """The robot_agent process: :class:`~conga.agent.AgentCore` wired to Zenoh and a Driver.
 
 Inputs (:class:`.inputs.AgentInputs`: replays, strangers and absurd numbers dropped and counted):
-localisation frames and the coordinator's References, in link order on zenoh's thread; teleop
-estop / release; the path and roster (kept for a restarted coordinator's state query,
-:mod:`conga.agent_state`); the coordinator's liveliness. Odometry comes from the driver.
+the coordinator's References (one per localisation frame; they carry this robot's measured pose in
+that frame, so they are the agent's clock), teleop estop / release, the path and roster (kept for
+a restarted coordinator's state query, :mod:`conga.agent_state`), the coordinator's liveliness,
+the driver's odometry. Every subscriber feeds one :class:`~services.common.inbox.Inbox`: samples
+are decoded and handled on the loop's own thread, in link order.
 
-When to compute frame k (once per frame): when the References of frame k are in (the normal case:
-they carry this robot's measured pose in frame k too, so they also stand for a frame that has not
-arrived yet); or, when frame k is in but its references are not, after ``reference_wait_s`` of
+In realtime the localisation frames themselves are subscribed to only while they are needed (a
+receive per frame and agent is the largest cost of a line on a small computer, see ``conga
+bench``): before the first references, while the coordinator's token is missing, while references
+are late (none for :data:`LATE_PERIODS` frame periods) and while the watchdog holds; then for
+:data:`FRAMES_LINGER_S` more. (The frame during which the coordinator dies therefore goes
+unanswered: the base keeps its last command for that frame.) In lockstep, where the simulator
+waits for an answer to every frame, they are always subscribed. While frames come, the rule for frame k is: compute when the References
+of frame k are in; when frame k is in but its references are not, after ``reference_wait_s`` of
 wall time, with the newest references (the core calls them stale if they are too old), and then
 at once for later frames until references come on time again; at once when the coordinator's
 liveliness token is gone or the newest references are already stale. In lockstep the simulator
@@ -16,13 +23,15 @@ waits (within the same budget) for the base's odometry up to the frame's publica
 
 The watchdog runs on this process's wall clock, independently of any input: when no frame, or no
 references, have come for ``watchdog_s`` the driver is sent a zero command (repeated every
-``watchdog_repeat_s`` while it holds): a real base keeps its last command otherwise. ``close()``
-sends zero too. AgentStatus goes out every ``status_period_s`` of frame time and on every change.
+``watchdog_repeat_s`` while it holds): a real base keeps its last command otherwise. (References
+stand for their frame: frames are owed only when references are not coming.) ``close()`` sends
+zero too. AgentStatus goes out every ``status_period_s`` of frame time and on every change.
 """
 
 from __future__ import annotations
 
 import logging
+import math
 import time
 from collections import deque
 from collections.abc import Callable
@@ -47,8 +56,9 @@ from conga.messages import (
     TeleopCommand,
     TeleopKind,
 )
-from services.common.mailbox import Mailbox, RateLimitedLog
-from services.common.receive import SMALL_MESSAGE_BYTES, decoding_callback, in_link_order
+from services.common.inbox import Inbox
+from services.common.mailbox import RateLimitedLog
+from services.common.receive import SMALL_MESSAGE_BYTES, decoding_callback
 from services.robot_agent.config import ServiceConfig
 from services.robot_agent.drivers import NO_FRAME, CommandTag, Driver
 from services.robot_agent.inputs import AgentInputs, HeldFrame, HeldReferences
@@ -59,11 +69,19 @@ log = logging.getLogger(__name__)
 NO_INPUT_AGE_MS = 1e9
 """AgentStatus age reported for an input never received (the field must be finite)."""
 ROSTER_BYTES = 64 * 1024
-_QUERIES = "queries"
-_TELEOP = "teleop"
 _MAX_WAIT_S = 0.05
+FRAMES_LINGER_S = 3.0
+"""Frames stay subscribed this long after the reason to want them went away (a subscription is
+a declaration every peer handles: not one per jittery frame)."""
+LATE_PERIODS = 3
+"""References are late after this many frame periods without any (and at least a period plus
+``reference_wait_s``): an outage, not a frame's jitter on a loaded computer."""
+DEFAULT_PERIOD_S = 1.0 / 30.0
+"""The frame period assumed until two references have shown the real one."""
 
 FrameId = tuple[str, int, int]
+_REFERENCES_AHEAD = 2
+"""References at most this many frames ahead of the newest frame stand for their frame."""
 
 
 class AgentService:
@@ -79,6 +97,7 @@ class AgentService:
         driver: Driver,
         problems: RateLimitedLog | None = None,
         wall_clock_s: Callable[[], float] = time.monotonic,
+        inbox: Inbox | None = None,
     ) -> None:
         self.core = AgentCore(cfg.agent)
         self.problems = problems or RateLimitedLog(log)
@@ -89,9 +108,14 @@ class AgentService:
         self._telemetry = telemetry
         self._driver = driver
         self._wall_s = wall_clock_s
-        self._mail = Mailbox()
-        self._version = 0
+        self.inbox = inbox or Inbox()
+        self._coordinator_alive: bool | None = None
+        self._queries: list[zenoh.Query] = []
         self._declared: list[Any] = []
+        self._frames_sub: Any = None
+        self._frames_until_s = -math.inf  # frames stay subscribed until then at least
+        self._period_ns: int | None = None  # the references' frame period (stamp delta)
+        self._refs_stamp_ns: int | None = None
         self._status_pub: Any = None
         self._odometry: deque[Odometry] = deque(maxlen=4096)
         self._odometry_stamp_ns: int | None = None  # the newest odometry used
@@ -106,59 +130,44 @@ class AgentService:
         self._zero_sent_s: float | None = None  # wall time of the last zero command sent
         self._watchdog: Status | None = None  # the stale input the watchdog is holding for
         self.watchdog_stops = 0
+        self.frames_subscriptions = 0
+        """How often the frames were subscribed to (1: only at the start)."""
         self._closed = False
 
     # --- Service ---------------------------------------------------------------------------------
 
     def start(self) -> None:
         s, f, rid, problems = self._session, self._fleet, self._cfg.robot_id, self.problems
-        inputs, mail = self.inputs, self._mail
+        inputs, inbox = self.inputs, self.inbox
         small = {"max_bytes": SMALL_MESSAGE_BYTES}
-
-        def offered(offer: Callable[[Any, float], str | None]) -> Callable[[Any], None]:
-            def deliver(msg: Message) -> None:
-                why = offer(msg, self._wall_s())
-                if why is None:
-                    self._mail.notify()
-                else:
-                    self.problems.warning(why, "%s: dropped a %s: %s", rid, type(msg).__name__, why)
-
-            return deliver
-
+        on_refs = decoding_callback(
+            References, self._offered(self._on_references), problems, **small
+        )
         self._declared += [
-            s.declare_subscriber(
-                keys.frames(f),
-                in_link_order(
-                    decoding_callback(Frame, offered(inputs.offer_frame), problems, **small)
-                ),
-            ),
-            s.declare_subscriber(
-                keys.references(f),
-                in_link_order(
-                    decoding_callback(
-                        References, offered(inputs.offer_references), problems, **small
-                    )
-                ),
-            ),
-            s.declare_subscriber(
+            inbox.subscribe(s, keys.references(f), on_refs),
+            inbox.subscribe(
+                s,
                 keys.teleop(f),
-                in_link_order(decoding_callback(TeleopCommand, self._on_teleop, problems, **small)),
+                decoding_callback(TeleopCommand, self._on_teleop, problems, **small),
             ),
-            s.declare_subscriber(
+            inbox.subscribe(
+                s,
                 keys.path(f),
                 decoding_callback(PathMessage, self._stored(inputs.offer_path), problems),
             ),
-            s.declare_subscriber(
+            inbox.subscribe(
+                s,
                 keys.roster(f),
                 decoding_callback(
                     Roster, self._stored(inputs.offer_roster), problems, max_bytes=ROSTER_BYTES
                 ),
             ),
             s.liveliness().declare_subscriber(
-                keys.coordinator_alive(f), self._on_coordinator, history=True
+                keys.coordinator_alive(f), inbox.callback(self._on_coordinator), history=True
             ),
-            s.declare_queryable(keys.agent_state(f, rid), lambda q: mail.push(_QUERIES, q)),
+            s.declare_queryable(keys.agent_state(f, rid), inbox.callback(self._on_query)),
         ]
+        self._want_frames(self._wall_s())  # before any references: the frames are the clock
         self._status_pub = s.declare_publisher(keys.agent_status(f, rid))
         self._send(ZERO, Status.STOPPED, NO_FRAME)  # the base starts from a known, safe command
         # The token last: mocap_sim waits for it, so everything above is in place by frame 0.
@@ -170,6 +179,72 @@ class AgentService:
             rid, a.law, a.gains, self._driver.name, self._cfg.clock, a.stale_s,
             self._cfg.reference_wait_s * 1e3, self._cfg.watchdog_s * 1e3, a.filter,
         )  # fmt: skip
+
+    def _offered(self, offer: Callable[[Any, float], str | None]) -> Callable[[Any], None]:
+        rid = self._cfg.robot_id
+
+        def deliver(msg: Message) -> None:
+            why = offer(msg, self._wall_s())
+            if why is not None:
+                self.problems.warning(why, "%s: dropped a %s: %s", rid, type(msg).__name__, why)
+
+        return deliver
+
+    def _on_references(self, msg: References, wall_s: float) -> str | None:
+        why = self.inputs.offer_references(msg, wall_s)
+        if why is None:
+            last, self._refs_stamp_ns = self._refs_stamp_ns, msg.stamp_ns
+            if last is not None and 0 < msg.stamp_ns - last <= 1_000_000_000:
+                self._period_ns = msg.stamp_ns - last
+        return why
+
+    # --- the frames, on demand ---------------------------------------------------------------------
+
+    @property
+    def frames_subscribed(self) -> bool:
+        return self._frames_sub is not None
+
+    def _frames_reason(self, now_s: float) -> str | None:
+        """Why the frames are needed now (None: the references stand for them)."""
+        if self._cfg.clock == "lockstep":
+            return "lockstep"  # the simulator waits for an answer to every frame, whatever comes
+        if self._coordinator_alive is not True:
+            return "no coordinator"
+        held_r = self.inputs.references
+        if held_r is None:
+            return "no references yet"
+        if now_s - held_r.wall_s > self._late_after_s():
+            return "references late"
+        if self._watchdog is not None:
+            return "watchdog"
+        return None
+
+    def _late_after_s(self) -> float:
+        period_s = DEFAULT_PERIOD_S if self._period_ns is None else self._period_ns * 1e-9
+        return max(LATE_PERIODS * period_s, period_s + self._cfg.reference_wait_s)
+
+    def _want_frames(self, now_s: float) -> None:
+        reason = self._frames_reason(now_s)
+        if reason is not None:
+            self._frames_until_s = now_s + FRAMES_LINGER_S
+            if self._frames_sub is None:
+                self.frames_subscriptions += 1
+                log.debug("%s: subscribing to the frames (%s)", self._cfg.robot_id, reason)
+                self._frames_sub = self.inbox.subscribe(
+                    self._session,
+                    keys.frames(self._fleet),
+                    decoding_callback(
+                        Frame,
+                        self._offered(self.inputs.offer_frame),
+                        self.problems,
+                        max_bytes=SMALL_MESSAGE_BYTES,
+                    ),
+                )
+        elif self._frames_sub is not None and now_s >= self._frames_until_s:
+            log.debug("%s: the references stand for the frames again", self._cfg.robot_id)
+            self._frames_sub.undeclare()
+            self._frames_sub = None
+            self.inputs.forget_frame()
 
     def _stored(self, offer: Callable[[Any], str | None]) -> Callable[[Any], None]:
         def deliver(msg: Message) -> None:
@@ -183,33 +258,40 @@ class AgentService:
     @property
     def coordinator_alive(self) -> bool | None:
         """The coordinator's liveliness token: present, gone, or None (not heard of yet)."""
-        alive: bool | None = self._mail.latest("coordinator_alive")
-        return alive
+        return self._coordinator_alive
 
     def _on_teleop(self, cmd: TeleopCommand) -> None:
-        # Only what the agent acts on is queued, so a flood of other kinds cannot push out an estop.
-        if cmd.kind in (TeleopKind.ESTOP, TeleopKind.RELEASE):
-            self._mail.push(_TELEOP, cmd)
+        if cmd.kind not in (TeleopKind.ESTOP, TeleopKind.RELEASE):
+            return  # the agent acts only on these (the line's speed and steering are the coordinator's)
+        why = self.core.teleop(cmd)
+        if why is not None:
+            self.problems.warning(
+                why, "%s: dropped a %s teleop command (seq %d): %s", self._cfg.robot_id,
+                cmd.kind, cmd.seq, why,
+            )  # fmt: skip
+
+    def _on_query(self, query: zenoh.Query) -> None:
+        self._queries.append(query)
 
     def _on_coordinator(self, sample: zenoh.Sample) -> None:
-        self._mail.put_latest("coordinator_alive", sample.kind == zenoh.SampleKind.PUT)
+        self._coordinator_alive = sample.kind == zenoh.SampleKind.PUT
 
     def step(self, timeout_s: float) -> bool:
         wait = max(0.0, min(timeout_s, _MAX_WAIT_S, self._next_deadline_s() - self._wall_s()))
-        self._version = self._mail.wait(self._version, wait)
-        for query in self._mail.drain(_QUERIES):
-            self._answer(query)
-        for cmd in self._mail.drain(_TELEOP):
-            why = self.core.teleop(cmd)
-            if why is not None:
-                self.problems.warning(
-                    why, "%s: dropped a %s teleop command (seq %d): %s", self._cfg.robot_id,
-                    cmd.kind, cmd.seq, why,
-                )  # fmt: skip
-        self._odometry.extend(self._driver.odometry())
-        self._compute_if_ready()
-        self._watch(self._wall_s())
+        self.inbox.pump(wait)
+        self.react()
         return True
+
+    def react(self) -> None:
+        """Act on what the inbox delivered: queries, the watchdog, the frame's command."""
+        queries, self._queries = self._queries, []
+        for query in queries:
+            self._answer(query)
+        self._odometry.extend(self._driver.odometry())
+        now_s = self._wall_s()
+        self._watch(now_s)  # first: inputs that just came lift it before computing
+        self._compute_if_ready()
+        self._want_frames(now_s)
 
     def close(self) -> None:
         """Send a zero command (status stopped), then leave the bus; safe to call twice."""
@@ -229,13 +311,19 @@ class AgentService:
             self._record(stop.stamp_ns, sent, Status.STOPPED)
             log.info(
                 "%s: stopped (zero command sent after frame %d); dropped %s; watchdog stops %d; "
-                "odometry jumps %d, outliers rejected %d",
+                "frames subscribed %d times; odometry jumps %d, outliers rejected %d",
                 self._cfg.robot_id, tag.frame, dict(sorted(self.problems.counts.items())),
-                self.watchdog_stops, self.core.odometry_jumps, self.core.rejected,
+                self.watchdog_stops, self.frames_subscriptions, self.core.odometry_jumps,
+                self.core.rejected,
             )  # fmt: skip
         finally:
-            for query in self._mail.drain(_QUERIES):
+            self.inbox.drain()
+            for query in self._queries:
                 query.drop()
+            self._queries.clear()
+            if self._frames_sub is not None:
+                self._frames_sub.undeclare()
+                self._frames_sub = None
             for declared in reversed(self._declared):
                 declared.undeclare()
             self._declared.clear()
@@ -248,6 +336,8 @@ class AgentService:
 
     def _compute_if_ready(self) -> None:
         held_f, held_r = self.inputs.frame, self.inputs.references
+        if held_r is not None and _rid(held_r) == self._done:
+            self._reference_late = False  # the references of the frame answered came after all
         target = self._target(held_f, held_r)
         if target is None:
             return
@@ -266,18 +356,25 @@ class AgentService:
         self, held_f: HeldFrame | None, held_r: HeldReferences | None
     ) -> tuple[FrameId, float, int] | None:
         """The newest frame not computed yet: (id, when it arrived, its publication stamp)."""
-        best: tuple[FrameId, float, int] | None = None
-        if held_f is not None:
-            f = held_f.frame
-            best = ((f.source, f.epoch, f.frame), held_f.wall_s, f.sent_ns)
+        done = self._done
+        if held_f is None:
+            # Frames not subscribed: the references (in order, per :mod:`conga.freshness`) are
+            # the clock; each new one is a frame to answer.
+            if held_r is None or _rid(held_r) == done:
+                return None
+            return (_rid(held_r), held_r.wall_s, held_r.references.frame_sent_ns)
+        f = held_f.frame
+        best = ((f.source, f.epoch, f.frame), held_f.wall_s, f.sent_ns)
         if held_r is not None:
             rid = _rid(held_r)
-            # References ahead of the newest frame of the same stream stand for their frame (they
-            # carry this robot's pose in it); another stream's references never set the clock.
-            if best is None or (rid[:2] == best[0][:2] and rid[2] > best[0][2]):
+            # References just ahead of the newest frame of the same stream stand for their frame
+            # (they carry this robot's pose in it); further ahead they are not believed to be a
+            # frame (a forgery would otherwise leave every real frame "already done"), and
+            # another stream's references never set the clock.
+            ahead = rid[2] - best[0][2]
+            if rid[:2] == best[0][:2] and 0 < ahead <= _REFERENCES_AHEAD:
                 best = (rid, held_r.wall_s, held_r.references.frame_sent_ns)
-        done = self._done
-        if best is None or best[0] == done:
+        if best[0] == done:
             return None
         if done is not None and best[0][:2] == done[:2] and best[0][2] < done[2]:
             return None
@@ -286,15 +383,18 @@ class AgentService:
     def _go_without_references(
         self, held_f: HeldFrame | None, held_r: HeldReferences | None, frame_wall_s: float
     ) -> bool:
-        if self._reference_late or self.coordinator_alive is False or held_r is None:
+        if self._reference_late or self.coordinator_alive is False:
             return True  # waited in vain last time / nobody to wait for: do not slow frames down
+        if held_r is None:  # none yet: wait for the first (a lockstep run must not depend on it)
+            return self._wall_s() - frame_wall_s >= self._cfg.reference_wait_s
         if held_f is not None:
             age_ns = held_f.frame.stamp_ns - held_r.references.stamp_ns
             if age_ns > self._cfg.agent.stale_ns:
                 return True  # the newest references are stale anyway
         if self._wall_s() - frame_wall_s < self._cfg.reference_wait_s:
             return False
-        log.warning(
+        self.problems.warning(
+            "late_references",
             "%s: no references for frame %d after %.1f ms: using the newest (frame %d)",
             self._cfg.robot_id,
             -1 if held_f is None else held_f.frame.frame,
@@ -317,13 +417,17 @@ class AgentService:
         deadlines = [now + _MAX_WAIT_S]
         held_f = self.inputs.frame
         if held_f is not None:
-            f = held_f.frame
-            if (f.source, f.epoch, f.frame) != self._done:
-                deadlines.append(held_f.wall_s + self._cfg.reference_wait_s)
+            target = self._target(held_f, self.inputs.references)
+            if target is not None:  # a frame still to answer: its references are waited for
+                deadlines.append(target[1] + self._cfg.reference_wait_s)
             deadlines.append(held_f.wall_s + self._cfg.watchdog_s)
         held_r = self.inputs.references
         if held_r is not None:
             deadlines.append(held_r.wall_s + self._cfg.watchdog_s)
+            if self._frames_sub is None:  # when the references would be late
+                deadlines.append(held_r.wall_s + self._late_after_s())
+        if self._frames_sub is not None and math.isfinite(self._frames_until_s):
+            deadlines.append(self._frames_until_s)
         if self._zero_sent_s is not None and self._watchdog is not None:
             deadlines.append(self._zero_sent_s + self._cfg.watchdog_repeat_s)
         return min(deadlines)
@@ -360,6 +464,9 @@ class AgentService:
             reference_stamp_ns=None if held_r is None else held_r.references.stamp_ns,
             coordinator_alive=self.coordinator_alive is not False,
         )
+        if self._watchdog is not None and self._cfg.clock == "realtime":
+            # Inputs stopped in wall time even if the frame clock has not caught up: stay stopped.
+            cmd, status, out = ZERO, self._watchdog, None
         tag = CommandTag(
             frame_source=fid[0], frame_epoch=fid[1], frame=fid[2], stamp_ns=stamp_ns,
             frame_wall_ns=wall_ns,
@@ -396,8 +503,9 @@ class AgentService:
         if self._armed_s is None:
             self._armed_s = now_s  # the first input: each kind is owed from now on
         limit = self._cfg.watchdog_s
-        frame_s = self._armed_s if held_f is None else held_f.wall_s
         refs_s = self._armed_s if held_r is None else held_r.wall_s
+        # References stand for their frame: frames are owed only when references do not come.
+        frame_s = refs_s if held_f is None else max(held_f.wall_s, refs_s)
         stale: Status | None = None
         if now_s - frame_s > limit:
             stale = Status.STALE_POSE

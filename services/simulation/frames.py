@@ -28,9 +28,12 @@ class FrameMaker:
         self.epoch = epoch
         self._seq = 0
 
-    def frames(self, tick: int, due: Sequence[Measurement]) -> list[Frame]:
-        """The frames that come out at ``tick``, oldest first."""
-        by_tick: dict[int, dict[str, Measurement]] = {}
+    def frames(
+        self, tick: int, due: Sequence[Measurement], frame_ticks: Sequence[int] = ()
+    ) -> list[Frame]:
+        """The frames that come out at ``tick``, oldest first: one per tick measured in ``due``
+        and per tick of ``frame_ticks`` (a frame in which every body was lost)."""
+        by_tick: dict[int, dict[str, Measurement]] = {j: {} for j in frame_ticks}
         for m in due:
             by_tick.setdefault(m.tick, {})[m.robot_id] = m
         wall_ns = time.time_ns()

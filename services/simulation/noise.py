@@ -129,6 +129,11 @@ class MocapModel:
         self._extra_ms = 0.0
         self._extra_until_s = 0.0
         self._first_tick: int | None = None
+        self._frames: deque[tuple[int, int]] = deque()  # (tick measured, tick due)
+        self._last_frame_due: int | None = None
+        self.frames_due: list[int] = []
+        """The ticks whose frames came out at the last step (a frame whose every body dropped
+        out still comes out: it says so)."""
 
     @property
     def config(self) -> NoiseConfig:
@@ -179,6 +184,14 @@ class MocapModel:
         """
         if self._first_tick is None:
             self._first_tick = tick
+        frame_due = tick if tick == self._first_tick else tick + self.latency_ticks_at(tick)
+        if self._last_frame_due is not None:
+            frame_due = max(frame_due, self._last_frame_due)
+        self._last_frame_due = frame_due
+        self._frames.append((tick, frame_due))
+        self.frames_due = []
+        while self._frames and self._frames[0][1] <= tick:
+            self.frames_due.append(self._frames.popleft()[0])
         for rid, pose in truths.items():
             self._check_robot(rid)
             frame = self._measure(rid, tick, pose)

@@ -18,6 +18,7 @@ SIM_TIMELINE: Final = "sim_time"
 UNTIMED_NS: Final = int(np.iinfo(np.int64).min)
 """Time reported for text events logged before the first `set_time` (it is NaT as int64)."""
 _SCALARS_COL: Final = "Scalars:scalars"
+_NAMES_COL: Final = "SeriesLines:names"
 _TEXT_COL: Final = "TextLog:text"
 
 
@@ -26,7 +27,11 @@ Series = tuple[npt.NDArray[np.int64], npt.NDArray[np.float64]]
 
 @dataclass(frozen=True, kw_only=True)
 class RecordingData:
-    """What a `.rrd` holds, as numbers: scalar series on sim_time, text events, entities."""
+    """What a `.rrd` holds, as numbers: scalar series on sim_time, text events, entities.
+
+    An entity holding several scalars per row (a group of series sharing stamps, named by its
+    static ``SeriesLines``) reads as one series per name: ``robots/tb1/truth`` holding x, y,
+    theta gives ``robots/tb1/truth/x`` ... (the paths of :func:`conga.entities.robot_series`)."""
 
     path: pathlib.Path
     application_id: str
@@ -66,16 +71,45 @@ def _times(batch: Any, num_rows: int) -> npt.NDArray[np.int64]:
     return np.asarray(column, dtype="timedelta64[ns]").astype(np.int64)
 
 
-def _scalars(entity: str, batch: Any, t_ns: npt.NDArray[np.int64]) -> Series:
+def _scalars(
+    entity: str, batch: Any, t_ns: npt.NDArray[np.int64]
+) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float64]]:
+    """(t, values (rows, k)): the rows of one chunk holding k scalars each (k the widest row;
+    rows with none are left out, rows of another width are an error)."""
     column = batch.column(_SCALARS_COL)
     lengths = np.asarray(column.value_lengths().fill_null(0).to_numpy(), dtype=np.int64)
-    if np.any(lengths > 1):
-        raise TelemetryError(f"{entity}: rows with several scalars are not a single series")
     flat = np.asarray(column.flatten().to_numpy(zero_copy_only=False), dtype=np.float64)
-    keep = lengths == 1
+    width = int(lengths.max()) if len(lengths) else 1
+    keep = lengths > 0
+    if np.any(lengths[keep] != width):
+        raise TelemetryError(f"{entity}: rows with different numbers of scalars")
     t_kept = t_ns[keep]
+    values = flat.reshape(-1, max(1, width))
     timed = t_kept != UNTIMED_NS
-    return t_kept[timed], flat[timed]
+    return t_kept[timed], values[timed]
+
+
+def _split(
+    entity: str,
+    pieces: list[tuple[npt.NDArray[np.int64], npt.NDArray[np.float64]]],
+    names: tuple[str, ...] | None,
+) -> dict[str, Series]:
+    """One entity's chunks as series: itself if it holds one scalar per row, else one series
+    ``entity/<name>`` per scalar (names from its SeriesLines, else the scalar's index)."""
+    widths = {p[1].shape[1] for p in pieces}
+    if len(widths) != 1:
+        raise TelemetryError(f"{entity}: chunks with different numbers of scalars per row")
+    (width,) = widths
+    t_all = np.concatenate([p[0] for p in pieces])
+    v_all = np.concatenate([p[1] for p in pieces])
+    order = np.argsort(t_all, kind="stable")
+    t_sorted, v_sorted = t_all[order], v_all[order]
+    if width == 1:
+        return {entity: (t_sorted, v_sorted[:, 0].copy())}
+    labels = names if names is not None and len(names) == width else tuple(map(str, range(width)))
+    return {
+        f"{entity}/{label}": (t_sorted, v_sorted[:, i].copy()) for i, label in enumerate(labels)
+    }
 
 
 def read_recording(path: pathlib.Path) -> RecordingData:
@@ -92,7 +126,8 @@ def read_recording(path: pathlib.Path) -> RecordingData:
     if len(ids) != 1:
         raise TelemetryError(f"{path} must hold exactly one recording id (the run id), has {ids}")
     entities: set[str] = set()
-    parts: dict[str, list[Series]] = {}
+    parts: dict[str, list[tuple[npt.NDArray[np.int64], npt.NDArray[np.float64]]]] = {}
+    names: dict[str, tuple[str, ...]] = {}
     events: list[tuple[int, str, str]] = []
     for chunk in reader.stream(store=stores[0]):
         entity = chunk.entity_path.lstrip("/")
@@ -100,21 +135,22 @@ def read_recording(path: pathlib.Path) -> RecordingData:
             continue
         entities.add(entity)
         batch = chunk.to_record_batch()
-        names = batch.schema.names
+        columns = batch.schema.names
+        if chunk.is_static and _NAMES_COL in columns:
+            for row in batch.column(_NAMES_COL).to_pylist():
+                if row:
+                    names[entity] = tuple(str(n) for n in row)
         if chunk.is_static or chunk.num_rows == 0:
             continue
         t_ns = _times(batch, chunk.num_rows)
-        if _SCALARS_COL in names:
+        if _SCALARS_COL in columns:
             parts.setdefault(entity, []).append(_scalars(entity, batch, t_ns))
-        if _TEXT_COL in names:
+        if _TEXT_COL in columns:
             for t, texts in zip(t_ns.tolist(), batch.column(_TEXT_COL).to_pylist(), strict=True):
                 events.extend((t, entity, text) for text in texts or ())
     series: dict[str, Series] = {}
     for entity, pieces in parts.items():
-        t_all = np.concatenate([p[0] for p in pieces])
-        v_all = np.concatenate([p[1] for p in pieces])
-        order = np.argsort(t_all, kind="stable")
-        series[entity] = (t_all[order], v_all[order])
+        series.update(_split(entity, pieces, names.get(entity)))
     events.sort(key=lambda e: (e[0], e[1]))
     return RecordingData(
         path=path,

@@ -82,7 +82,9 @@ def start_viewer_server(
 def merge_recordings(
     inputs: Sequence[pathlib.Path], output: pathlib.Path, *, timeout_s: float = 300.0
 ) -> None:
-    """`rerun rrd merge inputs -o output`; raises TelemetryError with the CLI's stderr."""
+    """`rerun rrd optimize inputs -o output`: the parts merged into one recording, their small
+    live chunks compacted into large ones (a third of the bytes; nothing dropped). Raises
+    TelemetryError with the CLI's stderr."""
     if not inputs:
         raise TelemetryError("merge_recordings needs at least one input .rrd")
     missing = [str(p) for p in inputs if not p.is_file()]
@@ -90,14 +92,14 @@ def merge_recordings(
         raise TelemetryError(f"cannot merge, missing .rrd files: {', '.join(missing)}")
     if any(p.resolve() == output.resolve() for p in inputs):
         raise TelemetryError(f"merge output {output} is also an input")
-    cmd = [*rerun_cli_command(), "rrd", "merge", *map(str, inputs), "-o", str(output)]
+    cmd = [*rerun_cli_command(), "rrd", "optimize", *map(str, inputs), "-o", str(output)]
     try:
         done = subprocess.run(
             cmd, capture_output=True, text=True, env=_cli_env(), timeout=timeout_s, check=False
         )
     except subprocess.TimeoutExpired as err:
-        raise TelemetryError(f"rerun rrd merge took longer than {timeout_s} s") from err
+        raise TelemetryError(f"rerun rrd optimize took longer than {timeout_s} s") from err
     if done.returncode != 0 or not output.is_file():
         raise TelemetryError(
-            f"rerun rrd merge failed (exit {done.returncode}): {done.stderr.strip()[-2000:]}"
+            f"rerun rrd optimize failed (exit {done.returncode}): {done.stderr.strip()[-2000:]}"
         )

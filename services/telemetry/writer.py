@@ -8,9 +8,16 @@ Entity paths come from :mod:`conga.entities`.
 
 Hot-path calls (truth, measured pose, reference, errors, commands, gaps, scalars) append to
 per-entity column buffers; the buffers go out with `send_columns` when `sim_time` has advanced by
-`flush_period_s`, when a buffer holds `max_buffered_rows`, and on `flush()`/`close()`. Everything
-runs on the caller's thread (use one Telemetry from one thread, the loop's); rerun's own batcher
-adds its usual ~0.2 s before bytes reach the sinks.
+`flush_period_s` (0.5 s), when a buffer holds `max_buffered_rows`, and on `flush()`/`close()`,
+spread over several frames (`max_sends_per_tick`) so no frame pays for all of them. Each
+`send_columns` makes one Rerun chunk, whose fixed cost (≈ 0.1–0.6 ms of CPU here) dwarfs its rows:
+so a group of series that share their stamps is one entity holding several scalars per row
+(`robots/<id>/truth` holds x, y, theta, named by a static `SeriesLines`; the reader in
+:mod:`.recordings` splits them back into `robots/<id>/truth/x` ...), and the map's shapes (robot
+boxes, arrows), which only a viewer looks at, are logged at most every `visual_period_s` (0.1 s).
+Everything the report reads is logged at the full frame rate. Everything runs on the caller's
+thread (one Telemetry per thread: the loop's), after the frame's messages went out; rerun's own
+batcher adds its usual ~0.2 s before bytes reach the sinks.
 """
 
 from __future__ import annotations
@@ -41,6 +48,35 @@ APP_ID: Final = "robot_conga"
 ENV_OFF: Final = {"RERUN_ANALYTICS": "0", "RERUN_TELEMETRY_ENABLED": "false"}
 GENERIC_SHAPE: Final = Shape(length_m=0.3, width_m=0.3, height_m=0.3)
 PALETTE: Final = ((230, 80, 60), (60, 140, 230), (70, 180, 90), (230, 170, 40), (160, 90, 200))
+
+
+_RERUN_THREADS: Final = ("ChunkBatcher", "RecordingStream", "file_writer", "tokio-rt-worker",
+                          "jemalloc_bg_thd")  # fmt: skip
+DEMOTED_NICE: Final = 10
+
+
+def demote_rerun_threads() -> int:
+    """Rerun's own threads (batcher, sinks) as ordinary low-priority threads, whatever priority
+    the process was given (a realtime run's control processes are SCHED_FIFO: the recording must
+    never preempt a command). The number of threads changed."""
+    if os.sched_getscheduler(0) == os.SCHED_OTHER and os.getpriority(os.PRIO_PROCESS, 0) >= 0:
+        return 0  # an ordinary process: nothing to keep the recording below
+    changed = 0
+    task_dir = pathlib.Path(f"/proc/{os.getpid()}/task")
+    try:
+        tids = [int(t.name) for t in task_dir.iterdir()]
+    except OSError:
+        return 0
+    for tid in tids:
+        try:
+            name = (task_dir / str(tid) / "comm").read_text().strip()
+            if name.startswith(_RERUN_THREADS):
+                os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
+                os.setpriority(os.PRIO_PROCESS, tid, DEMOTED_NICE)
+                changed += 1
+        except (OSError, ValueError):
+            continue
+    return changed
 
 
 def shape_for_kind(kind: str) -> Shape:
@@ -80,24 +116,39 @@ class _Trail:
 
 @dataclass(slots=True)
 class _Group:
-    """Rows logged by one call: one scalar entity per row element, plus an optional shape."""
+    """Rows logged by one call: one scalar entity per row element (``scalars``), or one entity
+    holding them all (``multi``: entity and the names of its series), plus an optional shape
+    (decimated to ``visual_period``)."""
 
-    scalars: tuple[str, ...]
+    scalars: tuple[str, ...] = ()
+    multi: tuple[str, tuple[str, ...]] | None = None
     shape: tuple[str, Shape] | None = None
     trail: _Trail | None = None
     times_ns: list[int] = field(default_factory=list)
     rows: list[tuple[float, ...]] = field(default_factory=list)
+    shape_times_ns: list[int] = field(default_factory=list)
+    shape_rows: list[tuple[float, ...]] = field(default_factory=list)
+    shape_last_ns: int | None = None
     queued: bool = False
+    named: bool = False  # the multi entity's SeriesLines names are logged
 
     @property
     def sends(self) -> int:
-        return len(self.scalars) + (self.shape is not None) + (self.trail is not None)
+        return (
+            len(self.scalars) + (self.multi is not None) + (self.shape is not None)
+            + (self.trail is not None)
+        )  # fmt: skip
+
+    @property
+    def pending(self) -> bool:
+        return bool(self.rows or self.shape_rows or (self.trail and self.trail.t_ns is not None))
 
 
 @dataclass(slots=True)
 class _Robot:
     truth: _Group
     measured: _Group
+    measured_series: _Group
     reference: _Group
     errors: _Group
     cmd: _Group
@@ -105,23 +156,35 @@ class _Robot:
 
 
 def _new_robot(rid: str, trail_max_points: int) -> _Robot:
+    def multi(group: entities.SeriesGroup, *names: str) -> tuple[str, tuple[str, ...]]:
+        for name in names:
+            entities.robot_series(rid, group, name)  # checks the names
+        return entities.robot_group(rid, group), names
+
     def series(group: entities.SeriesGroup, *names: str) -> tuple[str, ...]:
         return tuple(entities.robot_series(rid, group, name) for name in names)
 
     return _Robot(
         truth=_Group(
-            series("truth", "x", "y", "theta"),
-            (entities.world_robot(rid, "truth"), _pose_columns),
-            _Trail(entities.world_robot(rid, "trail"), collections.deque(maxlen=trail_max_points)),
+            multi=multi("truth", "x", "y", "theta"),
+            shape=(entities.world_robot(rid, "truth"), _pose_columns),
+            trail=_Trail(
+                entities.world_robot(rid, "trail"), collections.deque(maxlen=trail_max_points)
+            ),
         ),
-        measured=_Group((), (entities.world_robot(rid, "measured"), _arrow_columns)),
+        measured=_Group(shape=(entities.world_robot(rid, "measured"), _arrow_columns)),
+        measured_series=_Group(
+            multi=multi("measured", "x", "y", "theta"),
+            shape=(entities.world_robot(rid, "measured"), _arrow_columns),
+        ),
         reference=_Group(
-            series("reference", "x", "y", "theta", "s"),
-            (entities.world_robot(rid, "reference"), _arrow_columns),
+            multi=multi("reference", "x", "y", "theta", "s"),
+            shape=(entities.world_robot(rid, "reference"), _arrow_columns),
         ),
-        errors=_Group(series("errors", "e1", "e2", "e3")),
-        cmd=_Group(series("cmd", "u", "omega")),
-        gap=_Group((entities.spacing(rid),)),
+        errors=_Group(multi=multi("errors", "e1", "e2", "e3")),
+        # u and omega stay apart: different units, each plotted for the whole line
+        cmd=_Group(scalars=series("cmd", "u", "omega")),
+        gap=_Group(scalars=(entities.spacing(rid),)),
     )
 
 
@@ -136,7 +199,8 @@ class Telemetry:
         rrd_path: pathlib.Path | None,
         viewer_url: str | None = None,
         app_id: str = APP_ID,
-        flush_period_s: float = 0.2,
+        flush_period_s: float = 0.5,
+        visual_period_s: float = 0.1,
         max_buffered_rows: int = 256,
         max_sends_per_tick: int = 4,
         trail_spacing_m: float = 0.05,
@@ -145,10 +209,15 @@ class Telemetry:
     ) -> None:
         if not run_id:
             raise TelemetryError("run_id must be a non-empty string")
-        if not flush_period_s > 0.0 or min(max_buffered_rows, max_sends_per_tick) < 1:
+        if (
+            not flush_period_s > 0.0
+            or not visual_period_s >= 0.0
+            or min(max_buffered_rows, max_sends_per_tick) < 1
+        ):
             raise TelemetryError(
                 f"flush_period_s={flush_period_s}, max_buffered_rows={max_buffered_rows} and "
-                f"max_sends_per_tick={max_sends_per_tick} must be positive"
+                f"max_sends_per_tick={max_sends_per_tick} must be positive, visual_period_s="
+                f"{visual_period_s} >= 0"
             )
         if trail_max_points < 2:
             raise TelemetryError(f"trail_max_points must be >= 2, got {trail_max_points}")
@@ -162,6 +231,7 @@ class Telemetry:
         self.run_id = run_id
         meta_path = entities.process(process)
         self._flush_period_ns = round(flush_period_s * 1e9)
+        self._visual_period_ns = round(visual_period_s * 1e9)
         self._max_rows = max_buffered_rows
         self._sends_per_tick = max_sends_per_tick
         self._trail_spacing2 = trail_spacing_m**2
@@ -188,6 +258,7 @@ class Telemetry:
         if self._enabled:
             self._rec.set_sinks(*sinks)
             self._rec.log(meta_path, rr.AnyValues(pid=os.getpid()), static=True)
+            demote_rerun_threads()
 
     # time and flushing
 
@@ -200,7 +271,7 @@ class Telemetry:
         if stamp - self._flushed_ns >= self._flush_period_ns or stamp < self._flushed_ns:
             self._flushed_ns = stamp
             for group in self._groups:
-                if group.rows and not group.queued:
+                if group.pending and not group.queued:
                     group.queued = True
                     self._due.append(group)
         # Spread a period's sends over several ticks, so no control tick pays for all of them.
@@ -214,7 +285,8 @@ class Telemetry:
         """Send every buffered row now (rerun still batches before writing to the sinks)."""
         if self._enabled:
             for group in self._groups:
-                self._send(group)
+                if group.pending:
+                    self._send(group)
             self._due.clear()
 
     def close(self) -> None:
@@ -238,6 +310,17 @@ class Telemetry:
             points = np.array([(x, y, 0.01) for x, y in trail.points])
             self._log_at(trail.entity, trail.t_ns, rr.LineStrips3D([points]))
             trail.t_ns = None
+        if group.shape is not None and group.shape_rows:
+            entity, build = group.shape
+            stamps = np.array(group.shape_times_ns, dtype=np.int64).astype("timedelta64[ns]")
+            shape_rows = np.array(group.shape_rows, dtype=np.float64)
+            group.shape_times_ns.clear()
+            group.shape_rows.clear()
+            self._rec.send_columns(
+                entity,
+                indexes=[rr.TimeColumn(SIM_TIMELINE, duration=stamps)],
+                columns=build(shape_rows),
+            )
         if not group.rows:
             return
         # One time column and one array per group: send_columns' fixed cost dominates.
@@ -246,20 +329,35 @@ class Telemetry:
         rows = np.array(group.rows, dtype=np.float64)
         group.times_ns.clear()
         group.rows.clear()
-        if group.shape is not None:
-            entity, build = group.shape
-            self._rec.send_columns(entity, indexes=times, columns=build(rows))
+        if group.multi is not None:
+            entity, names = group.multi
+            if not group.named:
+                group.named = True
+                self._rec.log(entity, rr.SeriesLines(names=list(names)), static=True)
+            batch = rr.components.ScalarBatch(np.ascontiguousarray(rows[:, : len(names)]).ravel())
+            column = rr.ComponentColumn(self._scalar_descriptor, batch)
+            self._rec.send_columns(
+                entity, indexes=times, columns=[column.partition([len(names)] * len(rows))]
+            )
         for i, entity in enumerate(group.scalars):
             batch = rr.components.ScalarBatch(np.ascontiguousarray(rows[:, i]))
             column = rr.ComponentColumn(self._scalar_descriptor, batch)
             self._rec.send_columns(entity, indexes=times, columns=[column])
 
     def _push(self, group: _Group, row: tuple[float, ...]) -> None:
-        if self._now_ns is None:
+        now = self._now_ns
+        if now is None:
             raise TelemetryError(f"{self.process}: call set_time(stamp_ns) before logging series")
-        group.times_ns.append(self._now_ns)
-        group.rows.append(row)
-        if len(group.rows) >= self._max_rows:
+        if group.scalars or group.multi is not None:
+            group.times_ns.append(now)
+            group.rows.append(row)
+        if group.shape is not None:
+            last = group.shape_last_ns
+            if last is None or not 0 <= now - last < self._visual_period_ns:
+                group.shape_last_ns = now
+                group.shape_times_ns.append(now)
+                group.shape_rows.append(row)
+        if len(group.rows) >= self._max_rows or len(group.shape_rows) >= self._max_rows:
             self._send(group)
 
     def _log_at(self, entity: str, t_ns: int | None, *archetypes: rr.AsComponents) -> None:
@@ -273,7 +371,7 @@ class Telemetry:
         robot = self._robots.get(robot_id)
         if robot is None:
             robot = self._robots[robot_id] = _new_robot(robot_id, self._trail_max)
-            self._groups += [robot.truth, robot.measured, robot.reference]
+            self._groups += [robot.truth, robot.measured, robot.measured_series, robot.reference]
             self._groups += [robot.errors, robot.cmd, robot.gap]
         return robot
 
@@ -328,10 +426,15 @@ class Telemetry:
             trail.points.append((x, y))
             trail.t_ns = self._now_ns
 
-    def log_measured_pose(self, robot_id: str, x_m: float, y_m: float, theta_rad: float) -> None:
+    def log_measured_pose(
+        self, robot_id: str, x_m: float, y_m: float, theta_rad: float, *, series: bool = False
+    ) -> None:
+        """The localisation's measurement: an arrow on the map, and with ``series`` also the
+        ``robots/<id>/measured/*`` scalars (where there is no ground truth to report against)."""
         if self._enabled:
             pose = (float(x_m), float(y_m), float(theta_rad))
-            self._push(self._robot(robot_id).measured, pose)
+            robot = self._robot(robot_id)
+            self._push(robot.measured_series if series else robot.measured, pose)
 
     def log_reference(
         self, robot_id: str, x_m: float, y_m: float, theta_rad: float, s_m: float
@@ -357,7 +460,7 @@ class Telemetry:
             return
         group = self._scalars.get(entity)
         if group is None:
-            group = self._scalars[entity] = _Group((entities.check(entity),))
+            group = self._scalars[entity] = _Group(scalars=(entities.check(entity),))
             self._groups.append(group)
         self._push(group, (float(value),))
 

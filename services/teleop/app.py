@@ -14,6 +14,7 @@ Bad statuses (garbage, oversized, replayed or far-ahead ones) are dropped and co
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import secrets
 import sys
@@ -127,7 +128,13 @@ class TeleopLoop:
     def step(self, timeout_s: float) -> bool:
         if not self._source.waits_for_input:
             self._version = self._mail.wait(self._version, timeout_s)
-        self._pending.extend(self._source.poll(self.now_ns(), timeout_s))
+        # Sources count from the run's start (a script's t_s); the fleet clock may be a site's
+        # UNIX time: the coordinator's status says where the run started.
+        status = self.status
+        origin = 0 if status is None else status.origin_ns
+        now = None if status is None else status.stamp_ns - origin
+        for planned in self._source.poll(now, timeout_s):
+            self._pending.append(dataclasses.replace(planned, stamp_ns=planned.stamp_ns + origin))
         if self._pending and not self._pub.matching_status.matching:
             if not self._holding:
                 log.warning("no subscriber on %s yet: holding commands", keys.teleop(self._fleet))

@@ -10,18 +10,25 @@ Every process of a run logs into one recording (the run id); the services-side w
     world/robots/<id>/trail            bounded ground-truth trail, LineStrips3D
     world/robots/<id>/measured         measured pose, Arrows3D
     world/robots/<id>/reference        reference pose, Arrows3D
-    robots/<id>/truth/x|y|theta        Scalars (m, m, rad), mocap_sim's ground truth
-    robots/<id>/measured/x|y|theta     Scalars, the localisation's measurement (coordinator)
-    robots/<id>/reference/x|y|theta|s  Scalars (m, m, rad, m)
+    robots/<id>/truth                  Scalars x, y, theta (m, m, rad): mocap_sim's ground truth
+    robots/<id>/measured               Scalars x, y, theta: the localisation's measurement
+    robots/<id>/reference              Scalars x, y, theta, s (m, m, rad, m)
     robots/<id>/s_measured             Scalars, measured arc length (coordinator)
-    robots/<id>/errors/e1|e2|e3        Scalars (m, m, rad)
+    robots/<id>/errors                 Scalars e1, e2, e3 (m, m, rad)
     robots/<id>/cmd/u|omega            Scalars (m/s, rad/s)
     spacing/<id>                       Scalars, gap to the robot ahead (m)
     fleet/v_cmd, fleet/v_line          Scalars, commanded and line speed (m/s)
     latency/pose_to_cmd_ms             Scalars, frame published -> command at the base (mocap_sim)
+    localisation/rate_hz, age_ms       Scalars, the localisation bridge's frame rate and frame age
     meta/deadline_misses, meta/...     Scalars, counters logged at the end of a run
     events/<category>                  TextLog (categories: :mod:`conga.events`)
     meta/process/<process>             AnyValues (static): which processes contributed
+
+A group of series logged together (truth, measured, reference, errors) is one entity with several
+scalars per row, named by a static ``SeriesLines`` (one Rerun chunk per flush instead of one per
+series); :func:`robot_series` names each series of it (``robots/<id>/truth/x``), as the readers
+of a recording see it. The map's shapes are decimated (10 Hz of frame time); every scalar is at
+the frame rate.
 """
 
 from __future__ import annotations
@@ -38,6 +45,8 @@ PATH: Final = "world/path"
 V_CMD: Final = "fleet/v_cmd"
 V_LINE: Final = "fleet/v_line"
 LATENCY: Final = "latency/pose_to_cmd_ms"
+LOC_RATE: Final = "localisation/rate_hz"
+LOC_AGE: Final = "localisation/age_ms"
 DEADLINE_MISSES: Final = "meta/deadline_misses"
 LOST_COMMANDS: Final = "meta/lost_commands"
 PROCESS_PREFIX: Final = "meta/process/"

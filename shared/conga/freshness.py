@@ -14,9 +14,10 @@ a counter (a frame number, a ``seq``) with a stamp. :class:`StreamOrder` keeps o
   consecutive messages of one epoch (counters rising within the bounds) become the stream: a
   restarted source is followed again within ``silence_s`` plus a few messages, and a stream that
   jumped (a long outage) is picked up again the same way;
-* the first stream ever seen is followed from its first message; ``start_max``: that message
-  must count from below this (None: any number may start one, as a motion-capture system's frame
-  counter does).
+* the first stream ever seen is followed from its first message if that counts from below
+  ``start_max`` (None: any number may start one, as a motion-capture system's frame counter does);
+  a first stream already further on (this receiver started late) is followed after a run of
+  ``resync`` (at least 2) consistent messages.
 
 Pure: the caller passes its wall clock (``now_s``) in; lockstep runs only depend on it when a
 stream falls silent. :class:`SourceOrders` keeps one StreamOrder per source (teleop: one per
@@ -30,6 +31,8 @@ from collections import OrderedDict
 from collections.abc import Hashable
 from dataclasses import dataclass
 from enum import StrEnum
+
+_MAX_RUNS = 8
 
 
 class Verdict(StrEnum):
@@ -66,10 +69,12 @@ class OrderConfig:
                 f"max_ahead must be >= 1 and max_ahead_ns >= 0, got {self.max_ahead}, "
                 f"{self.max_ahead_ns}"
             )
-        for name in ("ahead_per_s", "ahead_ns_per_s", "silence_s"):
+        for name in ("ahead_per_s", "ahead_ns_per_s"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise ValueError(f"{name} must be finite and >= 0, got {value!r}")
+        if not self.silence_s >= 0:  # inf: a stream is never replaced (its source id is its epoch)
+            raise ValueError(f"silence_s must be >= 0, got {self.silence_s!r}")
         if self.resync < 1:
             raise ValueError(f"resync must be >= 1, got {self.resync}")
         if self.start_max is not None and self.start_max < 1:
@@ -93,7 +98,7 @@ class StreamOrder:
         self.number: int | None = None
         self.stamp_ns: int | None = None
         self._used_s = -math.inf
-        self._run: _Run | None = None
+        self._runs: OrderedDict[Hashable, _Run] = OrderedDict()
         self.adoptions = 0
         """How many times a stream was (re)adopted (the first one included)."""
 
@@ -104,14 +109,12 @@ class StreamOrder:
     def offer(self, epoch: Hashable, number: int, stamp_ns: int, now_s: float) -> Verdict:
         """Whether to use a message; if so it becomes the last one used."""
         cfg = self.cfg
-        if self.adoptions == 0:  # the first stream ever is followed from its first message
-            if cfg.start_max is not None and number >= cfg.start_max:
-                return Verdict.START
-            return self._adopt(epoch, number, stamp_ns, now_s)
+        if self.adoptions == 0 and (cfg.start_max is None or number < cfg.start_max):
+            return self._adopt(epoch, number, stamp_ns, now_s)  # the first stream, at once
         if self.epoch is not None and epoch == self.epoch:
             assert self.number is not None and self.stamp_ns is not None
             if number <= self.number or stamp_ns < self.stamp_ns:
-                return Verdict.OLD
+                return Verdict.OLD  # a replay never takes the stream, not even after a silence
             if self._plausible(self.number, self.stamp_ns, number, stamp_ns, now_s - self._used_s):
                 self._use(number, stamp_ns, now_s)
                 return Verdict.ACCEPT
@@ -123,11 +126,17 @@ class StreamOrder:
     def _candidate(
         self, epoch: Hashable, number: int, stamp_ns: int, now_s: float, verdict: Verdict
     ) -> Verdict:
-        """A message the stream does not take: does it continue a run that may replace it?"""
-        run = self._run
+        """A message the stream does not take: does it continue a run that may replace it?
+
+        One run is kept per epoch (a few), so strangers interleaved with a restarted source do
+        not keep breaking its run; a run is adopted once ``resync`` long while the followed
+        stream is silent. Old numbers of the followed epoch never start a run (replays of a
+        recorded stream must not take over a stream whose source died), so a forgery that comes
+        before a source's very first message, in its name, takes its place: only
+        authentication (the router's access control, issue [4/4]) prevents that."""
+        run = self._runs.get(epoch)
         continues = (
             run is not None
-            and run.epoch == epoch
             and number > run.number
             and stamp_ns >= run.stamp_ns
             and self._plausible(run.number, run.stamp_ns, number, stamp_ns, 0.0)
@@ -135,13 +144,12 @@ class StreamOrder:
         if continues and run is not None:
             run.number, run.stamp_ns, run.count = number, stamp_ns, run.count + 1
         else:
-            first_ok = self.epoch is not None or self.cfg.start_max is None
-            first_ok = first_ok or number < (self.cfg.start_max or 0)
-            if not first_ok:
-                self._run = None
-                return Verdict.START
-            run = self._run = _Run(epoch=epoch, number=number, stamp_ns=stamp_ns, count=1)
-        if run.count >= self.cfg.resync and self.silent(now_s):
+            run = self._runs[epoch] = _Run(epoch=epoch, number=number, stamp_ns=stamp_ns, count=1)
+        self._runs.move_to_end(epoch)
+        while len(self._runs) > _MAX_RUNS:
+            self._runs.popitem(last=False)
+        need = max(self.cfg.resync, 2 if self.adoptions == 0 else 1)
+        if run.count >= need and self.silent(now_s):
             return self._adopt(epoch, number, stamp_ns, now_s)
         return verdict
 
@@ -157,7 +165,7 @@ class StreamOrder:
     def _adopt(self, epoch: Hashable, number: int, stamp_ns: int, now_s: float) -> Verdict:
         self.epoch = epoch
         self.adoptions += 1
-        self._run = None
+        self._runs.clear()
         self._use(number, stamp_ns, now_s)
         return Verdict.ACCEPT
 

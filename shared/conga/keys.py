@@ -202,3 +202,39 @@ def robot_from_key(key: str) -> str:
                 if is_valid_id(robot) and template.replace(_ROBOT, robot) == "/".join(rest):
                     return robot
     raise ValueError(f"not a per-robot key: {key!r}")
+
+
+_FLEET_KINDS = {
+    "loc/frames": "frames",
+    "line/references": "references",
+    "line/status": "coordinator_status",
+    "line/path": "path",
+    "line/roster": "roster",
+    "teleop/cmd": "teleop",
+    "faults": "faults",
+    "alive/coordinator": "coordinator_alive",
+}
+PER_FRAME_KINDS = frozenset({"frames", "references", "command", "odom"})
+"""The publications the bus carries once per frame (at most 2N + 2 of them per frame)."""
+
+
+def kind_of(key: str) -> str | None:
+    """What a concrete key of this project is (``"frames"``, ``"command"``, ``"odom"``, ...: the
+    builder's name), or None for a key that is not one of ours."""
+    chunks = str(key).split("/")
+    if len(chunks) < 3 or chunks[0] != _ROOT or not is_valid_id(chunks[1]):
+        return None
+    rest = "/".join(chunks[2:])
+    if rest in _FLEET_KINDS:
+        return _FLEET_KINDS[rest]
+    try:
+        robot_from_key(key)
+    except ValueError:
+        return None
+    for name, template in _PER_ROBOT.items():
+        parts = template.split("/")
+        if len(parts) == len(chunks) - 2 and all(
+            p in (c, _ROBOT) for p, c in zip(parts, chunks[2:], strict=True)
+        ):
+            return name
+    return None

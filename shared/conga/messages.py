@@ -82,8 +82,8 @@ class RobotState(StrEnum):
     HOLD = "hold"
 
 
-Id = Annotated[str, msgspec.Meta(pattern=f"^{ID_PATTERN}$")]
-OptionalId = Annotated[str, msgspec.Meta(pattern=r"^[A-Za-z0-9_-]{0,32}$")]
+Id = Annotated[str, msgspec.Meta(pattern=rf"\A{ID_PATTERN}\Z")]
+OptionalId = Annotated[str, msgspec.Meta(pattern=r"\A[A-Za-z0-9_-]{0,32}\Z")]
 Text = Annotated[str, msgspec.Meta(max_length=MAX_TEXT_CHARS)]
 Count = Annotated[int, msgspec.Meta(ge=0, le=MAX_INT)]
 Position = Annotated[float, msgspec.Meta(ge=-MAX_POSITION_M, le=MAX_POSITION_M)]
@@ -125,18 +125,30 @@ class Message(msgspec.Struct, frozen=True, kw_only=True, forbid_unknown_fields=T
             raise DecodeError(f"expected bytes, got {type(data).__name__}")
         if len(data) > max_bytes:
             raise DecodeError(f"message of {len(data)} bytes exceeds the {max_bytes}-byte limit")
-        decoder = _DECODERS.get(cls)
-        if decoder is None:
-            decoder = _DECODERS[cls] = msgspec.msgpack.Decoder(cls)
-        try:
-            msg: Self = decoder.decode(data)
-        except (msgspec.DecodeError, ValueError, TypeError) as exc:
+        try:  # the header first (``v`` and ``t`` are required), then the tagged union
+            _HEADER.decode(data)
+            msg = _ANY.decode(data)
+        except (msgspec.DecodeError, ValueError, TypeError, RecursionError) as exc:
             raise DecodeError(f"{cls.__name__}: {exc}") from None
+        if not isinstance(msg, cls):
+            raise DecodeError(
+                f"{cls.__name__}: Invalid value {msg.TAG!r} - at `$.t` (a {type(msg).__name__}, "
+                f"expected {cls.TAG!r})"
+            )
         return msg
 
 
 _ENCODER = msgspec.msgpack.Encoder()
-_DECODERS: dict[type, msgspec.msgpack.Decoder[Any]] = {}
+
+
+class _Header(msgspec.Struct):
+    """What every message must carry (a message without ``v`` is of no known schema)."""
+
+    v: Literal[2]
+    t: str
+
+
+_HEADER = msgspec.msgpack.Decoder(_Header)
 
 
 def _unique(ids: tuple[str, ...], what: str) -> None:
@@ -422,8 +434,9 @@ def decode_any(data: bytes, *, max_bytes: int = MAX_MESSAGE_BYTES) -> Message:
     if len(data) > max_bytes:
         raise DecodeError(f"message of {len(data)} bytes exceeds the {max_bytes}-byte limit")
     try:
+        _HEADER.decode(data)
         msg: Message = _ANY.decode(data)
-    except (msgspec.DecodeError, ValueError, TypeError) as exc:
+    except (msgspec.DecodeError, ValueError, TypeError, RecursionError) as exc:
         raise DecodeError(str(exc)) from None
     return msg
 

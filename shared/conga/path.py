@@ -13,6 +13,8 @@ Why arc length and not ``y = g(x)`` (the paper's form): ``g`` breaks on steep an
 
 from __future__ import annotations
 
+import bisect
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from typing import Any
@@ -28,6 +30,11 @@ FloatArray = NDArray[np.float64]
 _GL_X, _GL_W = np.polynomial.legendre.leggauss(5)
 _TABLE_STEP_M = 0.01  # arc length between table nodes; u(s) Hermite error is <~1e-8 m at this size
 _MIN_POINT_GAP_M = 1e-9
+_FEW = 32  # up to this many points, plain floats beat numpy (its per-call overhead dominates)
+_NEWTON_TRUST_M = 0.1
+"""Newton from the last s is trusted for a point at most this far from the path: the nearest
+point elsewhere in the window would need the path to pass within twice this of itself there. A
+robot farther off (standing aside, rejoining, a detour round it) is searched on the grid."""
 
 
 class PathError(ValueError):
@@ -53,6 +60,8 @@ class Segment:
     d1: BSpline = field(repr=False)
     d2: BSpline = field(repr=False)
     hermite: FloatArray = field(repr=False)  # per table cell: u = c0 + c1 t + c2 t^2 + c3 t^3
+    poly: _Poly = field(repr=False)
+    """The spline as polynomial pieces: what every evaluation uses (one formula, numpy or not)."""
 
     @classmethod
     def build(cls, spline: BSpline, *, kind: str, s0_m: float, u_lo: float, u_hi: float) -> Segment:
@@ -61,6 +70,7 @@ class Segment:
         d1 = spline.derivative(1)
         d2 = spline.derivative(2) if spline.k >= 2 else _zero_like(spline)
         table_u, table_s, table_duds = _arc_length_table(d1, u_lo, u_hi)
+        hermite = _hermite_coefficients(table_s, table_u, table_duds)
         return cls(
             kind=kind,
             spline=spline,
@@ -73,7 +83,8 @@ class Segment:
             table_duds=table_duds,
             d1=d1,
             d2=d2,
-            hermite=_hermite_coefficients(table_s, table_u, table_duds),
+            hermite=hermite,
+            poly=_Poly.of(spline, table_s, hermite),
         )
 
     @property
@@ -89,6 +100,10 @@ class Segment:
         t = s - self.table_s[i]
         u: FloatArray = c[..., 0] + t * (c[..., 1] + t * (c[..., 2] + t * c[..., 3]))
         return u
+
+    def eval_py(self, s_rel: float) -> tuple[float, float, float, float, float, float]:
+        """(x, y, dx/du, dy/du, d2x/du2, d2y/du2) at ``s_rel`` (plain floats: the small-N path)."""
+        return self.poly.eval_py(self.poly.u_of_s(s_rel))
 
     def truncated(self, length_m: float) -> Segment:
         return replace(self, length_m=float(np.clip(length_m, 0.0, self.length_m)))
@@ -139,6 +154,90 @@ def _hermite_coefficients(s: FloatArray, u: FloatArray, duds: FloatArray) -> Flo
     return out
 
 
+@dataclass(frozen=True, eq=False)
+class _Poly:
+    """A segment's B-spline as polynomial pieces, ``r(u) = sum_j c[j] (u - x_i)^(k - j)`` on
+    ``[x_i, x_{i+1})``, and its u(s) table as plain lists: evaluated by the same Horner steps in
+    numpy (many points) and in plain floats (a few: the per-frame case, where numpy's per-call
+    overhead is most of the cost), so both give the same numbers."""
+
+    x: FloatArray
+    c: FloatArray  # (k + 1, pieces, 2)
+    periodic: bool
+    x_list: list[float]
+    c_list: list[tuple[tuple[float, float], ...]]
+    table_s: list[float]
+    hermite: list[tuple[float, float, float, float]]
+
+    @classmethod
+    def of(cls, spline: BSpline, table_s: FloatArray, hermite: FloatArray) -> _Poly:
+        k, t = int(spline.k), np.asarray(spline.t, dtype=float)
+        lo, hi = t[k], t[len(t) - k - 1]
+        x = np.unique(t[(t >= lo) & (t <= hi)])
+        left = x[:-1]
+        c = np.empty((k + 1, len(left), 2))
+        for j in range(k + 1):
+            order = k - j
+            c[j] = np.asarray(spline(left, nu=order), dtype=float) / math.factorial(order)
+        return cls(
+            x=x,
+            c=c,
+            periodic=spline.extrapolate == "periodic",
+            x_list=[float(v) for v in x],
+            c_list=[
+                tuple((float(c[j, i, 0]), float(c[j, i, 1])) for j in range(k + 1))
+                for i in range(len(left))
+            ],
+            table_s=[float(v) for v in table_s],
+            hermite=[(float(a), float(b), float(cc), float(d)) for a, b, cc, d in hermite],
+        )
+
+    def u_of_s(self, s_rel: float) -> float:
+        """:meth:`Segment.u_of_s` for one value, in plain floats."""
+        ts = self.table_s
+        sv = min(max(s_rel, 0.0), ts[-1])
+        i = min(max(bisect.bisect_right(ts, sv) - 1, 0), len(ts) - 2)
+        c0, c1, c2, c3 = self.hermite[i]
+        t = sv - ts[i]
+        return c0 + t * (c1 + t * (c2 + t * c3))
+
+    def eval_np(self, u: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+        x = self.x
+        if self.periodic:
+            u = x[0] + np.mod(u - x[0], x[-1] - x[0])
+        i = np.minimum(np.maximum(np.searchsorted(x, u, side="right") - 1, 0), len(x) - 2)
+        dx = (u - x[i])[:, None]
+        c = self.c[:, i, :]
+        p = c[0]
+        d = np.zeros_like(p)
+        dd = np.zeros_like(p)
+        for j in range(1, c.shape[0]):
+            dd = dd * dx + 2.0 * d
+            d = d * dx + p
+            p = p * dx + c[j]
+        return p, d, dd
+
+    def eval_py(self, u: float) -> tuple[float, float, float, float, float, float]:
+        xs = self.x_list
+        if self.periodic:
+            u = xs[0] + math.fmod(u - xs[0], xs[-1] - xs[0])
+            if u < xs[0]:
+                u += xs[-1] - xs[0]
+        i = min(max(bisect.bisect_right(xs, u) - 1, 0), len(xs) - 2)
+        dx = u - xs[i]
+        coef = self.c_list[i]
+        px, py = coef[0]
+        dpx = dpy = ddx = ddy = 0.0
+        for cx, cy in coef[1:]:
+            ddx = ddx * dx + 2.0 * dpx
+            ddy = ddy * dx + 2.0 * dpy
+            dpx = dpx * dx + px
+            dpy = dpy * dx + py
+            px = px * dx + cx
+            py = py * dx + cy
+        return px, py, dpx, dpy, ddx, ddy
+
+
 def _zero_like(spline: BSpline) -> BSpline:
     return BSpline(spline.t, np.zeros_like(spline.c), spline.k, extrapolate=spline.extrapolate)
 
@@ -184,6 +283,7 @@ class Path:
 
     segments: tuple[Segment, ...]
     _starts: FloatArray = field(init=False, repr=False)
+    _start_list: list[float] = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         if not self.segments:
@@ -192,6 +292,7 @@ class Path:
             if abs(a.s1_m - b.s0_m) > 1e-9:
                 raise PathError(f"segments are not contiguous in s: {a.s1_m} then {b.s0_m}")
         object.__setattr__(self, "_starts", np.array([seg.s0_m for seg in self.segments]))
+        object.__setattr__(self, "_start_list", [float(seg.s0_m) for seg in self.segments])
 
     # --- construction -------------------------------------------------------------------------
 
@@ -255,12 +356,8 @@ class Path:
         shape = (*np.shape(s_arr), 2)
         if len(self.segments) == 1:
             seg = self.segments[0]
-            u = seg.u_of_s(flat - seg.s0_m)
-            return (
-                _eval(seg.spline, u).reshape(shape),
-                _eval(seg.d1, u).reshape(shape),
-                _eval(seg.d2, u).reshape(shape),
-            )
+            pos, d1, d2 = seg.poly.eval_np(seg.u_of_s(flat - seg.s0_m))
+            return pos.reshape(shape), d1.reshape(shape), d2.reshape(shape)
         idx = np.searchsorted(self._starts, flat, side="right") - 1
         idx = np.minimum(np.maximum(idx, 0), len(self.segments) - 1)
         pos = np.empty((flat.size, 2))
@@ -269,11 +366,31 @@ class Path:
         for k in np.unique(idx):
             seg = self.segments[int(k)]
             mask = idx == k
-            u = seg.u_of_s(flat[mask] - seg.s0_m)
-            pos[mask] = _eval(seg.spline, u)
-            d1[mask] = _eval(seg.d1, u)
-            d2[mask] = _eval(seg.d2, u)
+            pos[mask], d1[mask], d2[mask] = seg.poly.eval_np(seg.u_of_s(flat[mask] - seg.s0_m))
         return pos.reshape(shape), d1.reshape(shape), d2.reshape(shape)
+
+    def point(self, s: float) -> tuple[float, float, float, float, float, float]:
+        """(x, y, dx, dy, ddx, ddy) at one arc length, in plain floats (derivatives in the
+        segment's parameter); the same numbers as the numpy evaluation."""
+        sv = min(max(float(s), self.s_start_m), self.s_end_m)
+        segs = self.segments
+        k = (
+            0
+            if len(segs) == 1
+            else min(max(bisect.bisect_right(self._start_list, sv) - 1, 0), len(segs) - 1)
+        )
+        seg = segs[k]
+        return seg.eval_py(sv - seg.s0_m)
+
+    def evaluate_few(self, s_values: Sequence[float]) -> list[tuple[float, float, float, float]]:
+        """(x, y, heading, signed curvature) at a few arc lengths, in plain floats (the
+        per-frame case); :meth:`evaluate` for arrays. Both give the same numbers."""
+        out = []
+        for s in s_values:
+            x, y, dx, dy, ddx, ddy = self.point(s)
+            speed = math.sqrt(dx * dx + dy * dy)
+            out.append((x, y, math.atan2(dy, dx), (dx * ddy - dy * ddx) / (speed * speed * speed)))
+        return out
 
     def position(self, s: ArrayLike) -> FloatArray:
         return self._derivatives(s)[0]
@@ -341,13 +458,83 @@ class Path:
                 raise PathError("project(): s_guess_m must be finite")
             lo = self.clip_s(guess - window_m)
             hi = self.clip_s(guess + window_m)
+        if s_guess_m is not None and window_m is not None:
+            # Tracking: each robot moved millimetres since its last s; Newton from there converges
+            # in a few steps. A robot it fails for (a jump, a bend folding back, far off the path:
+            # _NEWTON_TRUST_M) is searched on the grid.
+            if n <= _FEW:
+                s, ok = self._newton_few(pts, self.clip_s(guess), lo, hi)
+            else:
+                s, ok = self._newton(pts, self.clip_s(guess), lo, hi, iterations=6)
+            if bool(np.all(ok)):
+                out: FloatArray = s
+                return out
+            bad = ~ok
+            s[bad] = self._grid_newton(pts[bad], lo[bad], hi[bad], grid_step_m)
+            return s
+        return self._grid_newton(pts, lo, hi, grid_step_m)
+
+    def _grid_newton(
+        self, pts: FloatArray, lo: FloatArray, hi: FloatArray, grid_step_m: float
+    ) -> FloatArray:
+        """The nearest point by a grid over [lo, hi], refined by Newton steps."""
+        n = len(pts)
         m = max(3, int(np.ceil(float(np.max(hi - lo)) / grid_step_m)) + 1)
         frac = np.linspace(0.0, 1.0, m)
         grid = lo[:, None] + (hi - lo)[:, None] * frac[None, :]
         d2 = np.sum(np.square(self.position(grid) - pts[:, None, :]), axis=2)
         s = grid[np.arange(n), np.argmin(d2, axis=1)]
-        for _ in range(4):
+        s, _ = self._newton(pts, s, lo, hi, iterations=4)
+        return s
+
+    def _newton_few(
+        self, pts: FloatArray, s0: FloatArray, lo: FloatArray, hi: FloatArray
+    ) -> tuple[FloatArray, NDArray[np.bool_]]:
+        """:meth:`_newton` (6 iterations) in plain floats, one point at a time: the per-frame
+        case of a few robots, where numpy's call overhead is most of the cost."""
+        s_out = np.empty(len(pts))
+        ok = np.zeros(len(pts), dtype=bool)
+        s_lo, s_hi = self.s_start_m, self.s_end_m
+        for j in range(len(pts)):
+            px, py = float(pts[j, 0]), float(pts[j, 1])
+            a, b = float(lo[j]), float(hi[j])
+            sv = float(s0[j])
+            x, y, dx, dy, ddx, ddy = self.point(sv)
+            start_d2 = (x - px) ** 2 + (y - py) ** 2
+            step = math.inf
+            for _ in range(6):
+                if _ > 0:
+                    x, y, dx, dy, ddx, ddy = self.point(sv)
+                speed = math.sqrt(dx * dx + dy * dy)
+                tx, ty = dx / speed, dy / speed
+                kappa = (dx * ddy - dy * ddx) / (speed * speed * speed)
+                rx, ry = x - px, y - py
+                f = rx * tx + ry * ty
+                fp = 1.0 + kappa * (ry * tx - rx * ty)
+                step = f / max(fp, 1e-6) if fp > 1e-6 else 0.0
+                sv = min(max(sv - step, a), b)
+                if abs(step) < 1e-12:
+                    break
+            x, y, *_rest = self.point(sv)
+            d2 = (x - px) ** 2 + (y - py) ** 2
+            closer = d2 <= start_d2 + 1e-18
+            inside = (sv > a or a <= s_lo) and (sv < b or b >= s_hi)
+            s_out[j] = sv
+            ok[j] = abs(step) < 1e-9 and closer and inside and d2 <= _NEWTON_TRUST_M**2
+        return s_out, ok
+
+    def _newton(
+        self, pts: FloatArray, s0: FloatArray, lo: FloatArray, hi: FloatArray, *, iterations: int
+    ) -> tuple[FloatArray, NDArray[np.bool_]]:
+        """Newton steps on the along-track residual from ``s0``; whether each converged inside
+        (lo, hi) to a point no farther than where it started (the nearest one nearby)."""
+        s = s0.copy()
+        pos0 = None
+        step = np.full(len(s), np.inf)
+        for _ in range(iterations):
             pos, d1, dd = self._derivatives(s)
+            if pos0 is None:
+                pos0 = pos
             speed = np.hypot(d1[:, 0], d1[:, 1])
             t = d1 / speed[:, None]
             kappa = signed_curvature(d1, dd)
@@ -358,8 +545,15 @@ class Path:
             s = np.minimum(np.maximum(s - step, lo), hi)
             if float(np.max(np.abs(step))) < 1e-12:
                 break
-        out: FloatArray = s
-        return out
+        assert pos0 is not None
+        end = self.position(s)
+        closer = (
+            np.sum(np.square(end - pts), axis=1) <= np.sum(np.square(pos0 - pts), axis=1) + 1e-18
+        )
+        inside = ((s > lo) | (lo <= self.s_start_m)) & ((s < hi) | (hi >= self.s_end_m))
+        near = np.sum(np.square(end - pts), axis=1) <= _NEWTON_TRUST_M**2
+        ok = (np.abs(step) < 1e-9) & closer & inside & near
+        return s, ok
 
     # --- editing (returns new paths; the original is untouched) -------------------------------
 
@@ -401,8 +595,8 @@ class Path:
 def signed_curvature(d1: FloatArray, d2: FloatArray) -> FloatArray:
     """Signed curvature (+ left) from first and second derivatives of a planar curve."""
     cross = d1[..., 0] * d2[..., 1] - d1[..., 1] * d2[..., 0]
-    speed = np.hypot(d1[..., 0], d1[..., 1])
-    out: FloatArray = cross / speed**3
+    speed = np.sqrt(d1[..., 0] * d1[..., 0] + d1[..., 1] * d1[..., 1])
+    out: FloatArray = cross / (speed * speed * speed)
     return out
 
 

@@ -179,14 +179,14 @@ class PoseTracker:
         if last is not None and stamp_ns <= last[0]:
             return None
         skipped = None
-        if last is not None and self._estimate is not None:
+        if last is not None:
             increment = odometry_increment(last[1], pose)
-            if self._drivable(increment, stamp_ns - last[0]):
-                self._estimate = predict(self._estimate, increment, stamp_ns)
-            else:
+            if not self._drivable(increment, stamp_ns - last[0]):
                 self.odometry_jumps += 1
-                hist.clear()  # a new frame from here on
+                hist.clear()  # a new frame from here on (before any estimate too)
                 skipped = increment
+            elif self._estimate is not None:
+                self._estimate = predict(self._estimate, increment, stamp_ns)
         hist.append((stamp_ns, (float(pose[0]), float(pose[1]), float(pose[2]))))
         while hist and stamp_ns - hist[0][0] > ODOMETRY_HISTORY_NS:
             hist.popleft()

@@ -215,27 +215,30 @@ def propagate(
         # lag would carry the follower past the guard into the robot ahead.
         u_ref[guarded] = np.minimum(u_ref[guarded], np.maximum(rate[guarded], 0.0))
         u_ref[0] = max(rate[0], 0.0) if guarded[0] else rate[0]
-    pts = path.evaluate(s_new)
+    s_list = [float(v) for v in s_new]
+    u_list = [float(v) for v in u_ref]
     refs = [
         RobotReference(
             robot_id=rid,
             index=i,
-            s_m=float(s_new[i]),
-            x_m=float(pts.x_m[i]),
-            y_m=float(pts.y_m[i]),
-            theta_rad=float(pts.theta_rad[i]),
-            kappa_per_m=float(pts.kappa_per_m[i]),
-            u_mps=float(u_ref[i]),
-            omega_radps=float(u_ref[i] * pts.kappa_per_m[i]),
+            s_m=s_list[i],
+            x_m=x,
+            y_m=y,
+            theta_rad=theta,
+            kappa_per_m=kappa,
+            u_mps=u_list[i],
+            omega_radps=u_list[i] * kappa,
             guarded=bool(guarded[i]),
         )
-        for i, rid in enumerate(state.order)
+        for i, (rid, (x, y, theta, kappa)) in enumerate(
+            zip(state.order, path.evaluate_few(s_list), strict=True)
+        )
     ]
     new_state = replace(
         state,
-        s_ref_m=tuple(float(v) for v in s_new),
+        s_ref_m=tuple(s_list),
         offset_m=tuple(float(v) for v in offsets),
-        u_ref_mps=tuple(float(v) for v in u_ref),
+        u_ref_mps=tuple(u_list),
     )
     return new_state, refs
 

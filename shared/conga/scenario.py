@@ -14,11 +14,19 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from conga import site as sitelib
 from conga.control import Gains
 from conga.keys import check_id
 from conga.kinds import KINDS as _KIND_REGISTRY
 from conga.kinds import default_gains
 from conga.path import Path as CongaPath
+from conga.site import DeploySpec, LocalisationSpec, Ros2Spec, SimSpec, SiteSpec
+from conga.tomlcheck import ScenarioError as ScenarioError
+from conga.tomlcheck import choice as _choice
+from conga.tomlcheck import keys as _keys
+from conga.tomlcheck import num as _num
+from conga.tomlcheck import table as _table
+from conga.tomlcheck import xy as _xy
 
 KINDS = tuple(_KIND_REGISTRY)
 LAWS = ("paper", "frenet")
@@ -41,16 +49,18 @@ FAULT_KINDS = tuple(FAULT_PARAMS)
 _FAULT_NEEDS_ROBOT = {"kill_agent", "hang_agent", "restart_agent", "mocap_dropout", "stall"}
 
 
-class ScenarioError(ValueError):
-    """A scenario file that cannot be run as written."""
-
-
 @dataclass(frozen=True, kw_only=True)
 class RobotSpec:
     robot_id: str
     kind: str
     law: str
     gains: Gains
+    driver: str = "sim"
+    """How its agent reaches the base: "sim" (the simulated base) or "ros2" (a ROS 2 robot)."""
+    namespace: str = ""
+    """The robot's ROS 2 namespace (default ``/<id>``)."""
+    endpoint: str | None = None
+    """This robot's own Zenoh router for its ROS 2 topics (None: ``[ros2] endpoint``)."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -116,12 +126,6 @@ class FaultSpec:
 
 
 @dataclass(frozen=True, kw_only=True)
-class SiteSpec:
-    bounds_m: tuple[float, float, float, float] = (-100.0, -100.0, 100.0, 100.0)
-    """Where robots can be (x_min, y_min, x_max, y_max): a measurement outside is not believed."""
-
-
-@dataclass(frozen=True, kw_only=True)
 class RunSpec:
     duration_s: float = 40.0
     clock: str = "lockstep"
@@ -139,6 +143,16 @@ class Scenario:
     faults: tuple[FaultSpec, ...]
     run: RunSpec
     site: SiteSpec = field(default_factory=SiteSpec)
+    ros2: Ros2Spec = field(default_factory=Ros2Spec)
+    localisation: LocalisationSpec = field(default_factory=LocalisationSpec)
+    sim: SimSpec = field(default_factory=SimSpec)
+    deploy: DeploySpec = field(default_factory=DeploySpec)
+    """Which computer runs what (``[[hosts]]``); empty: everything on one machine."""
+
+    @property
+    def simulated(self) -> bool:
+        """Whether mocap_sim runs: simulated robots, or the simulator standing in for ROS 2 ones."""
+        return self.sim.stand_in or all(r.driver == "sim" for r in self.robots)
 
     @property
     def robot_ids(self) -> tuple[str, ...]:
@@ -169,7 +183,22 @@ def parse(data: Mapping[str, Any], *, name: str = "scenario") -> Scenario:
     _keys(
         "top level",
         data,
-        {"name", "fleet", "robots", "path", "mocap", "teleop", "faults", "run", "site"},
+        {
+            "name",
+            "fleet",
+            "robots",
+            "path",
+            "mocap",
+            "teleop",
+            "faults",
+            "run",
+            "site",
+            "ros2",
+            "localisation",
+            "sim",
+            "deploy",
+            "hosts",
+        },
     )
     name = str(data.get("name", name))
     fleet = _fleet(_table(data, "fleet", required=True))
@@ -179,7 +208,19 @@ def parse(data: Mapping[str, Any], *, name: str = "scenario") -> Scenario:
     teleop = _teleop(_table(data, "teleop"))
     faults = _faults(_table(data, "faults"), {r.robot_id for r in robots})
     run = _run(_table(data, "run"))
-    site = _site(_table(data, "site"))
+    site_spec = sitelib.site(_table(data, "site"))
+    ros2_spec = sitelib.ros2(_table(data, "ros2"))
+    loc = sitelib.localisation(_table(data, "localisation"), tuple(r.robot_id for r in robots))
+    sim_spec = sitelib.sim(_table(data, "sim"))
+    sitelib.check_drivers({r.robot_id: r.driver for r in robots}, loc, sim_spec)
+    simulated = sim_spec.stand_in or all(r.driver == "sim" for r in robots)
+    deploy_spec = sitelib.deploy(
+        _table(data, "deploy"),
+        data.get("hosts"),
+        tuple(r.robot_id for r in robots),
+        needs_localisation=loc.source != "sim",
+        simulated=simulated,
+    )
     return Scenario(
         name=name,
         fleet=fleet,
@@ -189,7 +230,11 @@ def parse(data: Mapping[str, Any], *, name: str = "scenario") -> Scenario:
         teleop=teleop,
         faults=faults,
         run=run,
-        site=site,
+        site=site_spec,
+        ros2=ros2_spec,
+        localisation=loc,
+        sim=sim_spec,
+        deploy=deploy_spec,
     )
 
 
@@ -235,7 +280,7 @@ def _robots(value: Any) -> tuple[RobotSpec, ...]:
         where = f"[[robots]] #{i}"
         if not isinstance(r, dict):
             raise ScenarioError(f"{where}: must be a table, got {r!r}")
-        _keys(where, r, {"id", "kind", "law", "gains"})
+        _keys(where, r, {"id", "kind", "law", "gains", "driver", "namespace", "endpoint"})
         rid = r.get("id")
         try:
             check_id(rid)
@@ -249,6 +294,9 @@ def _robots(value: Any) -> tuple[RobotSpec, ...]:
                 kind=kind,
                 law=_choice(where, r, "law", LAWS, "paper"),
                 gains=_gains(where, r.get("gains"), gains),
+                driver=_choice(where, r, "driver", sitelib.DRIVERS, "sim"),
+                namespace=sitelib.namespace(where, r.get("namespace"), str(rid)),
+                endpoint=sitelib.endpoint(where, r, "endpoint"),
             )
         )
     ids = [r.robot_id for r in out]
@@ -398,23 +446,6 @@ def _faults(t: Mapping[str, Any], robot_ids: set[str]) -> tuple[FaultSpec, ...]:
     return tuple(sorted(out, key=lambda f: f.t_s))
 
 
-def _site(t: Mapping[str, Any]) -> SiteSpec:
-    where = "[site]"
-    _keys(where, t, {"bounds_m"})
-    if "bounds_m" not in t:
-        return SiteSpec()
-    b = t["bounds_m"]
-    ok = isinstance(b, list) and len(b) == 4
-    ok = ok and all(not isinstance(v, bool) and isinstance(v, int | float) for v in b)
-    ok = ok and all(math.isfinite(v) for v in b) and b[0] < b[2] and b[1] < b[3]
-    if not ok:
-        raise ScenarioError(
-            f"{where} bounds_m: must be [x_min, y_min, x_max, y_max] with x_min < x_max and "
-            f"y_min < y_max, got {b!r}"
-        )
-    return SiteSpec(bounds_m=(float(b[0]), float(b[1]), float(b[2]), float(b[3])))
-
-
 def _run(t: Mapping[str, Any]) -> RunSpec:
     where = "[run]"
     _keys(where, t, {"duration_s", "clock", "physics_hz"})
@@ -423,85 +454,6 @@ def _run(t: Mapping[str, Any]) -> RunSpec:
         clock=_choice(where, t, "clock", CLOCKS, "lockstep"),
         physics_hz=_num(where, t, "physics_hz", default=240.0, gt=0, le=10000),
     )
-
-
-# --- checks -------------------------------------------------------------------------------------
-
-
-def _table(data: Mapping[str, Any], key: str, *, required: bool = False) -> Mapping[str, Any]:
-    if key not in data:
-        if required:
-            raise ScenarioError(f"[{key}]: this table is required")
-        return {}
-    t = data[key]
-    if not isinstance(t, dict):
-        raise ScenarioError(f"[{key}]: must be a table, got {t!r}")
-    return t
-
-
-def _keys(where: str, t: Mapping[str, Any], allowed: set[str]) -> None:
-    unknown = sorted(set(t) - allowed)
-    if unknown:
-        raise ScenarioError(
-            f"{where}: unknown key {unknown[0]!r}; allowed: {', '.join(sorted(allowed))}"
-        )
-
-
-def _num(
-    where: str,
-    t: Mapping[str, Any],
-    key: str,
-    *,
-    required: bool = False,
-    default: Any = 0.0,
-    gt: float | None = None,
-    ge: float | None = None,
-    lt: float | None = None,
-    le: float | None = None,
-) -> Any:
-    if key not in t:
-        if required:
-            raise ScenarioError(f"{where} {key}: required")
-        return default
-    v = t[key]
-    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
-        raise ScenarioError(f"{where} {key}: must be a finite number, got {v!r}")
-    v = float(v)
-    for ok, text in (
-        (gt is None or v > gt, f"> {gt}"),
-        (ge is None or v >= ge, f">= {ge}"),
-        (lt is None or v < lt, f"< {lt}"),
-        (le is None or v <= le, f"<= {le}"),
-    ):
-        if not ok:
-            raise ScenarioError(f"{where} {key}: must be {text}, got {v}")
-    return v
-
-
-def _choice(
-    where: str, t: Mapping[str, Any], key: str, allowed: tuple[str, ...], default: str | None
-) -> str:
-    if key not in t:
-        if default is None:
-            raise ScenarioError(f"{where} {key}: required; one of {', '.join(allowed)}")
-        return default
-    v = t[key]
-    if v not in allowed:
-        raise ScenarioError(f"{where} {key}: must be one of {', '.join(allowed)}, got {v!r}")
-    return str(v)
-
-
-def _xy(where: str, key: str, v: Any) -> tuple[float, float]:
-    ok = (
-        isinstance(v, list)
-        and len(v) == 2
-        and all(
-            not isinstance(c, bool) and isinstance(c, int | float) and math.isfinite(c) for c in v
-        )
-    )
-    if not ok:
-        raise ScenarioError(f"{where} {key}: must be [x, y] with finite numbers, got {v!r}")
-    return (float(v[0]), float(v[1]))
 
 
 # --- derived geometry ---------------------------------------------------------------------------

@@ -68,12 +68,9 @@ def test_quick_latency_pair_is_well_formed(tmp_path: Path) -> None:
             assert isinstance(row[col], float) and math.isfinite(row[col]), (col, row)
     assert any("target p50" in n for n in table["notes"])
     assert any("target p99" in n for n in table["notes"])
-    assert [r["stage"].split(":")[0] for r in stages["rows"]] == [
-        "mocap_sim",
-        "coordinator",
-        "agent",
-        "pose stamped -> command (the whole)",
-    ]
+    *hops, whole_label = [r["stage"] for r in stages["rows"]]
+    assert [h.split(":")[0] for h in hops] == ["mocap_sim", "coordinator", "agent"]
+    assert whole_label.endswith("-> command (the whole)"), whole_label  # frame stamped -> ...
     for row in stages["rows"]:
         assert row["n"] > 0 and math.isfinite(row["p50 ms"]) and row["p50 ms"] >= 0.0, row
     # the stages add up to the whole, per sample, so their medians are close to the whole's
@@ -113,17 +110,34 @@ def test_window_usage_is_cpu_time_over_wall_time() -> None:
 def test_profile_summary_categorizes_by_the_innermost_frame(tmp_path: Path) -> None:
     raw = tmp_path / "p.txt"
     raw.write_text(
-        "main (a.py:1);Telemetry.log_truth (conga/telemetry.py:9) 30\n"
-        "main (a.py:1);World.step (services/mocap_sim/world.py:130) 50\n"
-        "main (a.py:1);World.step (services/mocap_sim/world.py:130);f (numpy/core/x.py:3) 10\n"
-        "main (a.py:1);Mailbox.wait (services/common/bus.py:180);Condition.wait (threading.py:331) 10\n"
+        "main (a.py:1);RecordingStream.log (rerun_sdk/rerun/recording_stream.py:9) 30\n"
+        "main (a.py:1);stepSimulation (pybullet_utils/bullet_client.py:130) 50\n"
+        "main (a.py:1);stepSimulation (pybullet_utils/bullet_client.py:130);f (numpy/core/x.py:3) 10\n"
+        "main (a.py:1);Mailbox.wait (m.py:180);Condition.wait (threading.py:331) 10\n"
     )
     s = summarize(raw, process="mocap_sim", rate_hz=100.0, duration_s=1.0)
     assert s.samples == 100 and s.active == 90
     assert s.busy_pct == pytest.approx(90.0)
     assert s.categories["physics (pybullet)"] == pytest.approx(100 * 60 / 90)
     assert s.categories["telemetry (rerun)"] == pytest.approx(100 * 30 / 90)
-    assert s.top_leaves[0] == ("World.step", pytest.approx(100 * 60 / 90))
+    assert s.top_leaves[0] == ("stepSimulation", pytest.approx(100 * 60 / 90))
+
+
+def test_profile_summary_knows_the_modules_where_they_are_now(tmp_path: Path) -> None:
+    raw = tmp_path / "p.txt"
+    raw.write_text(
+        "main (a.py:1);Telemetry.log_truth (services/telemetry/writer.py:9) 30\n"
+        "main (a.py:1);World.step (services/simulation/world.py:130) 50\n"
+        "main (a.py:1);MocapModel.step (services/simulation/noise.py:180) 5\n"
+        "main (a.py:1);DiffDriveFirmware.update_odometry (services/simulation/firmware.py:9) 5\n"
+        "main (a.py:1);Mailbox.push (services/common/mailbox.py:60) 10\n"
+    )
+    s = summarize(raw, process="mocap_sim", rate_hz=100.0, duration_s=1.0)
+    assert s.active == 100
+    assert s.categories["telemetry (rerun)"] == pytest.approx(30.0)
+    assert s.categories["physics (pybullet)"] == pytest.approx(50.0)
+    assert s.categories["conga maths"] == pytest.approx(10.0)
+    assert s.categories["callback hand-off"] == pytest.approx(10.0)
 
 
 def test_table_prints_as_markdown_with_missing_cells() -> None:
@@ -173,7 +187,7 @@ def test_hogs_burn_cpu_while_held_and_are_reaped_after() -> None:
 
 
 MS = 1_000_000
-# rows (arrival, tick, pose_sent): tick 3's command came twice (the first one counts)
+# rows (arrival, frame, frame_sent): frame 3's command came twice (the first one counts)
 COMMANDS = [
     [15 * MS, 0, 9 * MS],
     [26 * MS, 1, 19 * MS],
@@ -182,7 +196,7 @@ COMMANDS = [
 ]
 
 
-def test_latency_stages_split_each_command_at_its_tick_and_reference() -> None:
+def test_latency_stages_split_each_command_at_its_frame_and_references() -> None:
     ms = MS
     result = fleet.FleetResult(
         name="synthetic",
@@ -194,7 +208,7 @@ def test_latency_stages_split_each_command_at_its_tick_and_reference() -> None:
         mocap={},
         latency_ms=np.zeros(0),
         tick_wall_ns=np.array([10 * ms, 20 * ms, 30 * ms], dtype=np.int64),
-        tick_numbers=np.array([0, 1, 3], dtype=np.int64),  # the observer missed tick 2
+        tick_numbers=np.array([0, 1, 3], dtype=np.int64),  # the observer missed frame 2
         commands={"a": np.array(COMMANDS, dtype=np.int64)},
         references={"a": np.array([[12 * ms, 0], [23 * ms, 1], [33 * ms, 3]], dtype=np.int64)},
     )

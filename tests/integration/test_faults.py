@@ -12,7 +12,7 @@ from fleet import finish, launch
 pytestmark = pytest.mark.integration
 
 SCENARIOS = Path(__file__).parents[2] / "deploy" / "scenarios"
-TICK_S = 1.0 / 120.0
+FRAME_S = 1.0 / 120.0  # the scenarios' localisation rate
 AGENT_LEASE_S = 0.5
 
 
@@ -61,7 +61,7 @@ def test_leader_hang_detected_within_lease(tmp_path: Path) -> None:
     _, m = run(tmp_path, "leader_hang")
     (fault,) = m["faults"]
     assert fault["detected_s"] is not None
-    assert fault["detected_s"] <= AGENT_LEASE_S + TICK_S
+    assert fault["detected_s"] <= AGENT_LEASE_S + FRAME_S
     assert m["robots"]["tb1"]["final_role"] == "leader"
     assert m["min_distance_to_lost_m"] >= 0.3
 

@@ -15,7 +15,8 @@ from pathlib import Path
 import pytest
 from fleet import finish, launch
 
-from conga.telemetry import read_recording
+from conga import entities
+from services.telemetry import read_recording
 
 pytestmark = pytest.mark.integration
 
@@ -65,8 +66,8 @@ def test_one_laikago_follows_a_turn_and_stays_up(tmp_path: Path) -> None:
     assert turn["settle_s"] is not None and turn["settle_s"] <= 1.0
     # It walked the path: about V_cmd * t along it, and turned by the commanded 0.5 rad.
     rec = read_recording(run_dir / "recording.rrd")
-    _, x = rec.series("robots/dog/truth/x")
-    _, y = rec.series("robots/dog/truth/y")
-    _, theta = rec.series("robots/dog/truth/theta")
+    x, y, theta = (
+        rec.series(entities.robot_series("dog", "truth", n))[1] for n in ("x", "y", "theta")
+    )
     assert math.hypot(x[-1] - x[0], y[-1] - y[0]) > 0.3 * 5.0
     assert theta[-1] == pytest.approx(0.5, abs=0.1)

@@ -10,7 +10,8 @@ from pathlib import Path
 import pytest
 from fleet import finish, launch
 
-from conga.telemetry import read_recording
+from conga import entities
+from services.telemetry import read_recording
 
 pytestmark = pytest.mark.integration
 
@@ -74,8 +75,9 @@ def test_lockstep_run_meets_the_bars(tmp_path: Path) -> None:
     rec = read_recording(run_dir / "recording.rrd")
     assert set(rec.processes()) == {*CHILDREN, "launcher"}
     for rid in "abc":
-        assert len(rec.series(f"robots/{rid}/truth/x")[0]) > 900  # 9 s at 120 Hz, from mocap_sim
-        assert len(rec.series(f"robots/{rid}/errors/e1")[0]) > 900  # from each agent
+        # 9 s at 120 Hz: truth from mocap_sim's own recording, errors from each agent
+        assert len(rec.series(entities.robot_series(rid, "truth", "x"))[0]) > 900
+        assert len(rec.series(entities.robot_series(rid, "errors", "e1"))[0]) > 900
 
 
 def test_uwb_line_follows_within_centimetres(tmp_path: Path) -> None:
@@ -110,7 +112,7 @@ def test_sigterm_stops_every_child_cleanly(tmp_path: Path) -> None:
     proc = launch(write_scenario(tmp_path, "term", duration=600.0), run_dir)
     try:
         deadline = time.monotonic() + 120
-        # Wait until the simulation is ticking (the agents have logged commands).
+        # Wait until the fleet is running (the last agent's recording has been created).
         while time.monotonic() < deadline and not (run_dir / "robot_agent_c.rrd").exists():
             time.sleep(0.2)
         time.sleep(3.0)

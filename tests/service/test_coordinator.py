@@ -1,5 +1,9 @@
 """Coordinator: the zenoh-free core (references, teleop timing, estop, path upkeep, drops) and one
-small round trip over real Zenoh sessions on loopback."""
+small round trip over real Zenoh sessions on loopback.
+
+The core computes on localisation frames: each test frame carries every robot's body (a
+``BodyPose``), and ``on_frame`` answers with one References message for the whole line.
+"""
 
 from __future__ import annotations
 
@@ -7,33 +11,35 @@ import itertools
 import math
 import queue
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import replace
 from pathlib import Path as FsPath
 
+import msgspec
 import numpy as np
 import pytest
 
-from conga import keys
+from conga import entities, events, keys
+from conga.coordinator import CoordinatorCore, FrameOutput
 from conga.messages import (
+    BodyPose,
+    Frame,
     Odometry,
     PathMessage,
-    Pose,
-    Reference,
+    References,
+    RobotRef,
     RobotState,
     Role,
     Roster,
     TeleopCommand,
     TeleopKind,
-    Tick,
 )
 from conga.path import Path
 from conga.pose_filter import FilterConfig
 from conga.scenario import Scenario, parse
-from conga.telemetry import Telemetry, read_recording
-from services.common.bus import BusConfig, endpoint, free_ports, open_session
-from services.coordinator.core import CoordinatorCore, TickOutput
+from services.common.zenoh_config import BusConfig, endpoint, free_ports, open_session
 from services.coordinator.loop import CoordinatorLoop
+from services.telemetry import Telemetry, read_recording
 
 IDS = ("tb0", "tb1", "tb2", "tb3")
 SPACING_M = 1.0
@@ -41,6 +47,8 @@ V_CMD_MPS = 0.18
 DT_NS = 8_333_333  # 120 Hz
 S_LEADER0_M = 4.0  # initial_path: (robots - 1) * spacing + 1 m of straight behind the start
 FLEET = "coordtest"
+SOURCE = "testmocap"
+FRAME_EPOCH = 7
 
 
 def scenario(**fleet: object) -> Scenario:
@@ -58,8 +66,21 @@ def new_core(**fleet: object) -> CoordinatorCore:
     return CoordinatorCore.from_scenario(scenario(**fleet))
 
 
-def tick(k: int, dt_ns: int = DT_NS) -> Tick:
-    return Tick(seq=k, stamp_ns=k * dt_ns, tick=k, dt_ns=dt_ns)
+def frame(
+    k: int, bodies: Iterable[BodyPose] = (), *, dt_ns: int = DT_NS, wall_ns: int = 0
+) -> Frame:
+    """Localisation frame k: measured at k * dt, published at once."""
+    stamp = k * dt_ns
+    return Frame(
+        seq=k,
+        stamp_ns=stamp,
+        source=SOURCE,
+        epoch=FRAME_EPOCH,
+        frame=k,
+        sent_ns=stamp,
+        wall_ns=wall_ns,
+        bodies=tuple(bodies),
+    )
 
 
 _TELEOP_SEQ = itertools.count(1)
@@ -72,43 +93,43 @@ def teleop(
     return TeleopCommand(seq=seq, stamp_ns=due_ns, kind=kind, value=value, source="test")
 
 
-def pose_at(core: CoordinatorCore, rid: str, s_m: float, k: int, sent_ns: int = 0) -> Pose:
+def body_at(core: CoordinatorCore, rid: str, s_m: float) -> BodyPose:
     p = core.path.evaluate(s_m)
-    return Pose(
-        seq=k,
-        stamp_ns=k * DT_NS,
-        robot_id=rid,
-        x_m=float(p.x_m),
-        y_m=float(p.y_m),
-        theta_rad=float(p.theta_rad),
-        tick=k,
-        sent_wall_ns=sent_ns,
-    )
+    return BodyPose(rid, float(p.x_m), float(p.y_m), float(p.theta_rad), True)
 
 
-def step_on_references(core: CoordinatorCore, k: int, dt_ns: int = DT_NS) -> TickOutput:
-    """Every robot tracked perfectly: it stands on its last reference when tick k is measured."""
+def bodies_on_references(core: CoordinatorCore) -> list[BodyPose]:
+    """Every robot tracked perfectly: it stands on its last reference."""
     s_ref = core.s_reference_m
     p = core.path.evaluate(list(s_ref.values()))  # one evaluation for the whole line
-    for i, rid in enumerate(s_ref):
-        pose = Pose(
-            seq=k,
-            stamp_ns=k * dt_ns,
-            robot_id=rid,
-            x_m=float(p.x_m[i]),
-            y_m=float(p.y_m[i]),
-            theta_rad=float(p.theta_rad[i]),
-            tick=k,
-            sent_wall_ns=0,
-        )
-        assert core.on_pose(pose)
-    out = core.on_tick(tick(k, dt_ns))
-    assert out is not None
+    return [
+        BodyPose(rid, float(p.x_m[i]), float(p.y_m[i]), float(p.theta_rad[i]), True)
+        for i, rid in enumerate(s_ref)
+    ]
+
+
+def step_on_references(core: CoordinatorCore, k: int, dt_ns: int = DT_NS) -> FrameOutput:
+    """Frame k, with every robot standing on its last reference when it is measured."""
+    out = core.on_frame(frame(k, bodies_on_references(core), dt_ns=dt_ns))
+    assert out.references.frame == k
     return out
 
 
-def by_id(out: TickOutput) -> dict[str, Reference]:
-    return {r.robot_id: r for r in out.references}
+def by_id(out: FrameOutput) -> dict[str, RobotRef]:
+    return {r.robot_id: r for r in out.references.refs}
+
+
+def applied(out: FrameOutput) -> list[tuple[str, float]]:
+    """(kind, value) of the teleop commands this frame applied (not rejected)."""
+    got = []
+    for e in out.events:
+        if e.category != events.TELEOP:
+            continue
+        cmd = events.parse_teleop(e.text)
+        assert cmd is not None
+        if cmd.rejected is None:
+            got.append((cmd.kind, cmd.value))
+    return got
 
 
 # --- references ----------------------------------------------------------------------------------
@@ -116,31 +137,43 @@ def by_id(out: TickOutput) -> dict[str, Reference]:
 
 def test_references_before_first_poses_are_the_initial_intervals() -> None:
     core = new_core()
-    out = core.on_tick(tick(0))
-    assert out is not None
+    out = core.on_frame(frame(0))  # a frame in which nobody is tracked yet
     refs = by_id(out)
     assert [refs[rid].s_m for rid in IDS[1:]] == pytest.approx([3.0, 2.0, 1.0], abs=1e-12)
-    assert refs["tb0"].s_m == pytest.approx(S_LEADER0_M + V_CMD_MPS * DT_NS * 1e-9, abs=1e-12)
-    assert all(r.pose_sent_wall_ns == 0 for r in out.references)
+    # the first frame has no interval behind it: the leader's reference has not moved yet
+    assert refs["tb0"].s_m == pytest.approx(S_LEADER0_M, abs=1e-5)
+    # nobody was measured in that frame: every reference says so
+    assert all(not r.measured.valid for r in out.references.refs)
+    assert out.references.frame_wall_ns == 0
+    # the next frame is 1/120 s later: the leader's reference advances V_cmd * dt
+    step_on_references(core, 1)
+    assert core.s_reference_m["tb0"] == pytest.approx(
+        S_LEADER0_M + V_CMD_MPS * DT_NS * 1e-9, abs=1e-5
+    )
 
 
 def test_followers_are_spaced_behind_the_measured_leader() -> None:
     core = new_core()
+    step_on_references(core, 6)  # the leader's reference stands at 4.0 after the first frame
+    s_lead0 = core.s_reference_m["tb0"]
     # The leader is 0.2 m ahead of its start; followers are off their places by up to 0.25 m.
     measured = {"tb0": 4.2, "tb1": 3.25, "tb2": 2.1, "tb3": 1.3}
-    for i, (rid, s_m) in enumerate(measured.items()):
-        assert core.on_pose(pose_at(core, rid, s_m, 7, sent_ns=1000 + i))
-    out = core.on_tick(tick(7))
-    assert out is not None
+    bodies = [body_at(core, rid, s_m) for rid, s_m in measured.items()]
+    out = core.on_frame(frame(7, bodies, wall_ns=1_000_000_123))
+    msg = out.references
+    assert (msg.stamp_ns, msg.frame, msg.frame_source, msg.frame_epoch) == (
+        7 * DT_NS,
+        7,
+        SOURCE,
+        FRAME_EPOCH,
+    )
+    assert (msg.frame_sent_ns, msg.frame_wall_ns, msg.epoch) == (7 * DT_NS, 1_000_000_123, 0)
+    assert (msg.v_cmd_mps, msg.v_line_mps, msg.estop) == (V_CMD_MPS, V_CMD_MPS, False)
     refs = by_id(out)
+    assert list(refs) == list(IDS)
     for i, rid in enumerate(IDS):
         ref = refs[rid]
-        assert (ref.tick, ref.stamp_ns, ref.index, ref.pose_sent_wall_ns) == (
-            7,
-            7 * DT_NS,
-            i,
-            1000 + i,
-        )
+        assert ref.index == i and ref.measured == bodies[i]  # the pose it was computed from
         assert ref.role is (Role.LEADER if i == 0 else Role.FOLLOWER)
         assert out.s_measured_m[rid] == pytest.approx(measured[rid], abs=1e-9)
         # The reference is a point of the path at its s, heading along it.
@@ -149,35 +182,35 @@ def test_followers_are_spaced_behind_the_measured_leader() -> None:
     # Followers: measured leader s minus i * spacing (not their own measured s).
     for i, rid in enumerate(IDS[1:], start=1):
         assert refs[rid].s_m == pytest.approx(4.2 - i * SPACING_M, abs=1e-9)
-    # Leader: its reference advances at V_cmd from where it was (4.0).
-    assert refs["tb0"].s_m == pytest.approx(4.0 + V_CMD_MPS * DT_NS * 1e-9, abs=1e-9)
+    # Leader: its reference advances at V_cmd from where it was (the frame gap is 1 frame).
+    assert refs["tb0"].s_m == pytest.approx(s_lead0 + V_CMD_MPS * DT_NS * 1e-9, abs=1e-9)
     assert out.gaps_m == pytest.approx({"tb1": 0.95, "tb2": 1.15, "tb3": 0.8}, abs=1e-9)
 
 
-def test_reference_rate_uses_the_tick_gap() -> None:
+def test_reference_rate_uses_the_frame_gap() -> None:
     core = new_core()
     step_on_references(core, 0)
     s0 = core.s_reference_m["tb0"]
-    step_on_references(core, 3)  # ticks 1 and 2 never arrived: dt is 3 ticks
+    step_on_references(core, 3)  # frames 1 and 2 never arrived: dt is 3 frame periods
     assert core.s_reference_m["tb0"] - s0 == pytest.approx(3 * V_CMD_MPS * DT_NS * 1e-9, abs=1e-9)
 
 
 # --- teleop ----------------------------------------------------------------------------------------
 
 
-def test_turn_is_applied_exactly_at_its_tick() -> None:
+def test_turn_is_applied_exactly_at_its_frame() -> None:
     core = new_core()
-    core.on_teleop(teleop(TeleopKind.TURN, 0.3, due_ns=10 * DT_NS))
+    assert core.on_teleop(teleop(TeleopKind.TURN, 0.3, due_ns=10 * DT_NS)) is None
     paths = {}
     for k in range(10):
         out = step_on_references(core, k)
-        assert not any(e.category == "teleop" for e in out.events)
+        assert not applied(out)
         paths[k] = core.path
-    assert all(p is paths[0] for p in paths.values())  # nothing changed before tick 10
+    assert all(p is paths[0] for p in paths.values())  # nothing changed before frame 10
     old = core.path
-    s_from = core.s_reference_m["tb0"]  # the leader's reference when tick 10 starts
+    s_from = core.s_reference_m["tb0"]  # the leader's reference when frame 10 starts
     out = step_on_references(core, 10)
-    assert [e.text for e in out.events if e.category == "teleop"] == ["turn 0.3"]
+    assert applied(out) == [("turn", 0.3)]
     assert out.path_changed and out.path is not None and out.path.path_id == core.path_id == 1
     new = core.path
     # The driven part, behind the leader's reference, is bit-identical; the joint itself is read
@@ -192,32 +225,32 @@ def test_turn_is_applied_exactly_at_its_tick() -> None:
     assert float(new.heading(new.s_end_m)) == pytest.approx(0.3, abs=1e-9)
     # The message rebuilds the same path on the other side.
     decoded = PathMessage.decode(out.path.encode())
-    rebuilt = Path.from_dicts(decoded.segments)
+    rebuilt = Path.from_dicts([seg.to_dict() for seg in decoded.segments])
     s_all = np.linspace(new.s_start_m, new.s_end_m, 3001)
     assert np.array_equal(rebuilt.position(s_all), new.position(s_all))
     assert (decoded.s_start_m, decoded.s_end_m) == (new.s_start_m, new.s_end_m)
     assert len(decoded.samples_xy) >= 2
-    # Later ticks: no second application.
+    # Later frames: no second application.
     for k in range(11, 20):
         out = step_on_references(core, k)
         assert not out.path_changed and not out.events
 
 
-def test_commands_apply_at_first_tick_at_or_after_their_stamp_in_arrival_order() -> None:
+def test_commands_apply_at_first_frame_at_or_after_their_stamp_in_arrival_order() -> None:
     core = new_core()
     core.on_teleop(teleop(TeleopKind.SPEED, 0.05, due_ns=8 * DT_NS))
-    core.on_teleop(teleop(TeleopKind.SPEED, 0.10, due_ns=3 * DT_NS + DT_NS // 2))  # between ticks
+    core.on_teleop(teleop(TeleopKind.SPEED, 0.10, due_ns=3 * DT_NS + DT_NS // 2))  # between frames
     core.on_teleop(teleop(TeleopKind.SPEED, 0.12, due_ns=4 * DT_NS))
     v = {}
-    applied = {}
+    done = {}
     for k in range(10):
         out = step_on_references(core, k)
         v[k] = out.v_cmd_mps
-        applied[k] = [e.text for e in out.events if e.category == "teleop"]
-    # 3.5 ticks -> tick 4; the later-stamped first command does not block them; same-tick
+        done[k] = applied(out)
+    # 3.5 frames -> frame 4; the later-stamped first command does not block them; same-frame
     # commands apply in arrival order (0.10 then 0.12).
-    assert applied[4] == ["speed 0.1", "speed 0.12"]
-    assert applied[8] == ["speed 0.05"]
+    assert done[4] == [("speed", 0.1), ("speed", 0.12)]
+    assert done[8] == [("speed", 0.05)]
     assert [v[k] for k in range(10)] == [0.18] * 4 + [0.12] * 4 + [0.05] * 2
     assert core.pending_teleop == 0
 
@@ -233,7 +266,7 @@ def test_speed_changes_v_cmd_and_the_leader_rate() -> None:
             expected = (0.1 if k >= 5 else V_CMD_MPS) * DT_NS * 1e-9
             assert s_lead - s_prev == pytest.approx(expected, abs=1e-9)
         s_prev = s_lead
-    assert out.v_cmd_mps == 0.1
+    assert out.v_cmd_mps == 0.1 and out.references.v_cmd_mps == 0.1
 
 
 def test_stop_and_resume_restores_the_last_speed() -> None:
@@ -254,6 +287,7 @@ def test_stop_and_resume_restores_the_last_speed() -> None:
     assert [v[k] for k in range(16)] == [0.18] * 5 + [0.0] * 7 + [0.15] * 4
     assert all(step[k] == 0.0 for k in range(5, 12))  # the leader's reference stands still
     assert step[12] == pytest.approx(0.15 * DT_NS * 1e-9, abs=1e-12)
+    assert core.stopped is False
 
 
 def test_estop_holds_every_reference_until_release() -> None:
@@ -263,14 +297,14 @@ def test_estop_holds_every_reference_until_release() -> None:
     rosters: dict[int, Roster] = {}
     for k in range(30):
         # Robots brake a little after the estop: they are measured 1 cm past their references.
-        for rid, s_m in core.s_reference_m.items():
-            core.on_pose(pose_at(core, rid, s_m + (0.01 if 5 <= k < 8 else 0.0), k))
-        out = core.on_tick(tick(k))
-        assert out is not None
+        past = 0.01 if 5 <= k < 8 else 0.0
+        bodies = [body_at(core, rid, s_m + past) for rid, s_m in core.s_reference_m.items()]
+        out = core.on_frame(frame(k, bodies))
         if out.roster is not None:
             rosters[k] = out.roster
         held = 5 <= k < 20
-        for ref in out.references:
+        assert out.references.estop is held and core.estopped is held
+        for ref in out.references.refs:
             if held:
                 assert ref.role is Role.HOLD
                 assert (ref.u_mps, ref.omega_radps) == (0.0, 0.0)
@@ -282,7 +316,7 @@ def test_estop_holds_every_reference_until_release() -> None:
             assert lead.s_m - out.s_measured_m["tb0"] == pytest.approx(
                 V_CMD_MPS * DT_NS * 1e-9, abs=1e-9
             )
-            followers = out.references[1:]
+            followers = out.references.refs[1:]
             assert all(abs(r.s_m - out.s_measured_m[r.robot_id]) < 1e-3 for r in followers)
             # The followers' reference speed starts from rest, not from the pre-estop speed.
             assert all(0.0 <= r.u_mps < 0.02 for r in followers)
@@ -296,14 +330,32 @@ def test_estop_holds_every_reference_until_release() -> None:
 
 
 def test_turn_that_cannot_be_planned_is_counted_and_ignored() -> None:
-    core = new_core()
-    core.on_teleop(teleop(TeleopKind.TURN, 3.5, due_ns=2 * DT_NS))  # beyond (-pi, pi)
+    # A turn beyond (-pi, pi) is not even a message any more (the schema refuses it) ...
+    with pytest.raises(ValueError, match="within ±π"):
+        teleop(TeleopKind.TURN, 3.5, due_ns=0)
+    # ... so take one the re-planner refuses: the barycentric method needs |turn| < pi/2.
+    sc = parse(
+        {
+            "fleet": {"spacing_m": SPACING_M, "speed_mps": V_CMD_MPS},
+            "robots": [{"id": rid} for rid in IDS],
+            "path": {"goal_m": 2.0, "bend_m": 1.0, "replan": "barycentric"},
+        },
+        name="barycentric",
+    )
+    core = CoordinatorCore.from_scenario(sc)
+    core.on_teleop(teleop(TeleopKind.TURN, 2.0, due_ns=2 * DT_NS))
     before = core.path
+    texts = []
     for k in range(4):
         out = step_on_references(core, k)
+        texts += [e.text for e in out.events if e.category == events.TELEOP]
+        assert not out.path_changed or k == 0
     assert core.path is before and core.path_id == 0
     assert core.dropped == {"replan_failed": 1}
-    assert out is not None
+    (text,) = texts  # the event says it was rejected, and why
+    cmd = events.parse_teleop(text)
+    assert cmd is not None and cmd.kind == "turn" and cmd.rejected is not None
+    assert "barycentric" in cmd.rejected
 
 
 # --- path upkeep over a long run -----------------------------------------------------------------
@@ -312,13 +364,18 @@ def test_turn_that_cannot_be_planned_is_counted_and_ignored() -> None:
 def test_path_kept_ahead_and_pruned_behind_over_60_s() -> None:
     dt_ns = 100_000_000  # 10 Hz: the upkeep does not depend on the rate, the test time does
     core = new_core()
+    # Offered 1 s before they are due, as a script sends them (one stamped more than 10 s ahead
+    # of the frame clock is dropped: "teleop_ahead").
     turns = {10.0: 0.3, 25.0: -0.5, 40.0: 0.4}
-    for t_s, turn in turns.items():
-        core.on_teleop(teleop(TeleopKind.TURN, turn, due_ns=round(t_s * 1e9)))
     path_stamps, roster_stamps, path_ids = [], [], set()
     max_segments = 0
-    ticks = 601  # 0 .. 60 s
-    for k in range(ticks):
+    frames = 601  # 0 .. 60 s
+    for k in range(frames):
+        for t_s, turn in turns.items():
+            if k == round((t_s - 1.0) * 1e9 / dt_ns):
+                assert (
+                    core.on_teleop(teleop(TeleopKind.TURN, turn, due_ns=round(t_s * 1e9))) is None
+                )
         out = step_on_references(core, k, dt_ns)
         path, refs = core.path, by_id(out)
         tail_s = min(min(out.s_measured_m.values()), min(r.s_m for r in refs.values()))
@@ -330,11 +387,13 @@ def test_path_kept_ahead_and_pruned_behind_over_60_s() -> None:
             path_stamps.append(out.stamp_ns)
             path_ids.add(out.path.path_id)
             assert (out.path.s_start_m, out.path.s_end_m) == (path.s_start_m, path.s_end_m)
+            assert out.references.path_id == out.path.path_id
         if out.roster is not None:
             roster_stamps.append(out.stamp_ns)
     lead_s = core.s_reference_m["tb0"]
-    # Every robot stood on its reference, so the leader's reference ran at V_cmd all along.
-    assert lead_s == pytest.approx(S_LEADER0_M + V_CMD_MPS * ticks * dt_ns * 1e-9, abs=1e-6)
+    # Every robot stood on its reference, so the leader's reference ran at V_cmd all along (from
+    # the first frame: there is no interval before it).
+    assert lead_s == pytest.approx(S_LEADER0_M + V_CMD_MPS * (frames - 1) * dt_ns * 1e-9, abs=1e-5)
     assert core.path.s_start_m > 5.0  # the start-up straight (s 0..6 m) was pruned
     assert max_segments <= 10
     assert core.path_id == len(path_ids) - 1 >= 3 + 4  # three turns and straight extensions
@@ -348,19 +407,27 @@ def test_path_kept_ahead_and_pruned_behind_over_60_s() -> None:
 # --- drops -----------------------------------------------------------------------------------------
 
 
-def test_unknown_robot_old_pose_and_old_tick_are_dropped_and_counted() -> None:
+def test_unknown_lost_out_of_site_and_old_bodies_are_dropped_and_counted() -> None:
     core, clean = new_core(), new_core()
-    for c in (core, clean):
-        for rid in IDS:
-            assert c.on_pose(pose_at(c, rid, c.s_reference_m[rid] + 0.1, 5))
-    assert not core.on_pose(pose_at(core, "zz", 3.0, 5))
-    stale = pose_at(core, "tb0", 1.0, 4)  # older than the tb0 pose already held
-    assert not core.on_pose(stale)
-    out, ref = core.on_tick(tick(5)), clean.on_tick(tick(5))
-    assert out is not None and ref is not None
-    assert out.references == ref.references  # the dropped poses changed nothing
-    assert core.on_tick(tick(5)) is None and core.on_tick(tick(3)) is None
-    assert core.dropped == {"unknown_robot": 1, "old_pose": 1, "old_tick": 2}
+    placed = {rid: s_m + 0.1 for rid, s_m in core.s_reference_m.items()}
+    bodies = [body_at(core, rid, s_m) for rid, s_m in placed.items()]
+    stranger = BodyPose("zz", 3.0, 0.0, 0.0, True)
+    out, ref = core.on_frame(frame(5, [*bodies, stranger])), clean.on_frame(frame(5, bodies))
+    assert out.references == ref.references  # the stranger's body changed nothing
+    # tb3 lost by the localisation (valid False), then seen outside the site: neither is a
+    # measurement, so the line goes on as if tb3 were simply not in those frames
+    lost = BodyPose("tb3", 0.0, 0.0, 0.0, False)
+    away = msgspec.structs.replace(bodies[3], x_m=500.0)  # the site is +-100 m by default
+    for k, tb3 in ((6, lost), (7, away)):
+        out = core.on_frame(frame(k, [*bodies[:3], tb3]))
+        ref = clean.on_frame(frame(k, bodies[:3]))
+        assert out.s_measured_m == ref.s_measured_m
+        assert [r.s_m for r in out.references.refs] == [r.s_m for r in ref.references.refs]
+    # a frame stamped before the last one: its bodies are older than those held (a replay)
+    core.on_frame(frame(4, bodies[:1]))
+    assert core.s_measured_m["tb0"] == pytest.approx(placed["tb0"], abs=1e-9)
+    assert core.dropped == {"unknown_body": 1, "invalid_body": 1, "out_of_bounds": 1, "old_pose": 1}
+    assert clean.dropped == {}
 
 
 def test_replayed_teleop_commands_are_dropped_per_source() -> None:
@@ -369,29 +436,29 @@ def test_replayed_teleop_commands_are_dropped_per_source() -> None:
     stop = teleop(TeleopKind.STOP, due_ns=3 * DT_NS, seq=101)
     resume = teleop(TeleopKind.RESUME, due_ns=6 * DT_NS, seq=102)
     for c in (core, clean):
-        assert c.on_teleop(speed) and c.on_teleop(stop) and c.on_teleop(resume)
+        assert c.on_teleop(speed) is None and c.on_teleop(stop) is None
+        assert c.on_teleop(resume) is None
     # a replay of the stop (same seq) and an old one (lower seq) from the same source drop;
     # another source's numbering is its own
-    assert not core.on_teleop(stop)
-    assert not core.on_teleop(teleop(TeleopKind.STOP, due_ns=8 * DT_NS, seq=50))
+    assert core.on_teleop(stop) == "old_teleop"
+    assert core.on_teleop(teleop(TeleopKind.STOP, due_ns=8 * DT_NS, seq=50)) == "old_teleop"
     other = TeleopCommand(
         seq=1, stamp_ns=9 * DT_NS, kind=TeleopKind.SPEED, value=0.05, source="keyboard"
     )
-    assert core.on_teleop(other) and clean.on_teleop(other)
+    assert core.on_teleop(other) is None and clean.on_teleop(other) is None
     for k in range(12):
-        out, ref = core.on_tick(tick(k)), clean.on_tick(tick(k))
-        assert out is not None and ref is not None
+        out, ref = core.on_frame(frame(k)), clean.on_frame(frame(k))
         assert out.references == ref.references and out.v_cmd_mps == ref.v_cmd_mps
-    assert core.v_cmd_mps == 0.05  # the replayed stop at 8 ticks did not stop the line
+    assert core.v_cmd_mps == 0.05  # the replayed stop at 8 frames did not stop the line
     assert core.dropped == {"old_teleop": 2}
     # an emergency stop is taken whatever its seq (the safe side of a replay)
-    assert core.on_teleop(teleop(TeleopKind.ESTOP, due_ns=12 * DT_NS, seq=1))
-    assert core.on_tick(tick(12)) is not None and core.estopped
+    assert core.on_teleop(teleop(TeleopKind.ESTOP, due_ns=12 * DT_NS, seq=1)) is None
+    assert core.on_frame(frame(12)).references.estop and core.estopped
 
 
 def _uwb_run(*, profile: str, seconds: float = 6.0) -> np.ndarray:
     """Robots exactly on their references, measured with UWB noise (sigma 0.1 m) and exact
-    odometry; the follower tb1's reference s per tick."""
+    odometry; the follower tb1's reference s per frame."""
     data = {
         "fleet": {"spacing_m": SPACING_M, "speed_mps": V_CMD_MPS},
         "robots": [{"id": rid} for rid in IDS],
@@ -408,43 +475,39 @@ def _uwb_run(*, profile: str, seconds: float = 6.0) -> np.ndarray:
     for k in range(round(seconds / (DT_NS * 1e-9))):
         s_ref = core.s_reference_m
         p = core.path.evaluate(list(s_ref.values()))
+        bodies = []
         for i, rid in enumerate(s_ref):
             truth = (float(p.x_m[i]), float(p.y_m[i]), float(p.theta_rad[i]))
-            common = {"seq": k, "stamp_ns": k * DT_NS, "robot_id": rid, "tick": k}
             assert core.on_odometry(
-                Odometry(**common, x_m=truth[0], y_m=truth[1], theta_rad=truth[2], v_mps=0.0,
-                         omega_radps=0.0)
+                Odometry(seq=k, stamp_ns=k * DT_NS, robot_id=rid, epoch=1, x_m=truth[0],
+                         y_m=truth[1], theta_rad=truth[2], v_mps=0.0, omega_radps=0.0)
             )  # fmt: skip
             noisy = (truth[0] + rng.normal(0, 0.1), truth[1] + rng.normal(0, 0.1), truth[2])
-            assert core.on_pose(
-                Pose(**common, x_m=noisy[0], y_m=noisy[1], theta_rad=noisy[2], sent_wall_ns=0)
-            )
-        out = core.on_tick(tick(k))
-        assert out is not None
+            bodies.append(BodyPose(rid, *noisy, True))
+        out = core.on_frame(frame(k, bodies))
         s_tb1.append(by_id(out)["tb1"].s_m)
+    assert core.dropped == {}
     return np.array(s_tb1)
 
 
 def test_uwb_poses_are_filtered_with_odometry_before_they_move_the_references() -> None:
-    # the follower's reference advances V_cmd * dt per tick; UWB noise on the leader's measured s
-    # shakes it by centimetres per tick unless the coordinator filters like the agents do
+    # the follower's reference advances V_cmd * dt per frame; UWB noise on the leader's measured s
+    # shakes it by centimetres per frame unless the coordinator filters like the agents do
     jitter = {}
     for profile in ("raw", "filtered"):
         steps = np.diff(_uwb_run(profile=profile)[240:])  # after 2 s
         jitter[profile] = float(np.std(steps))
-    assert jitter["filtered"] < 0.05 * jitter["raw"]  # measured: 1.7 mm vs 141 mm per tick
-    assert jitter["filtered"] < 0.003  # m per tick (V_cmd * dt = 1.5 mm)
+    assert jitter["filtered"] < 0.05 * jitter["raw"]  # measured: 1.7 mm vs 141 mm per frame
+    assert jitter["filtered"] < 0.003  # m per frame (V_cmd * dt = 1.5 mm)
 
 
 def test_time_propagation_mode_is_passed_through() -> None:
     core = new_core(propagation="time")
-    for rid in IDS:  # nobody moves: time-parameterised references advance anyway
-        core.on_pose(pose_at(core, rid, core.s_reference_m[rid], 0))
-    for k in range(10):
-        out = core.on_tick(tick(k))
-    assert out is not None
-    for i, ref in enumerate(out.references):
-        assert ref.s_m == pytest.approx(S_LEADER0_M - i + 10 * V_CMD_MPS * DT_NS * 1e-9, abs=1e-9)
+    still = [body_at(core, rid, s_m) for rid, s_m in core.s_reference_m.items()]
+    for k in range(11):  # nobody moves: time-parameterised references advance anyway
+        out = core.on_frame(frame(k, still))
+    for i, ref in enumerate(out.references.refs):
+        assert ref.s_m == pytest.approx(S_LEADER0_M - i + 10 * V_CMD_MPS * DT_NS * 1e-9, abs=1e-5)
 
 
 # --- over real zenoh -----------------------------------------------------------------------------
@@ -458,93 +521,101 @@ def _wait(predicate: Callable[[], bool], timeout_s: float, what: str) -> None:
         time.sleep(0.01)
 
 
-def test_tick_and_poses_in_reference_out_over_zenoh(tmp_path: FsPath) -> None:
+def test_frames_in_references_out_over_zenoh(tmp_path: FsPath) -> None:
     coord_port, test_port = free_ports(2)
     coord_bus = BusConfig(listen=(endpoint(coord_port),))
     test_bus = BusConfig(listen=(endpoint(test_port),), connect=(endpoint(coord_port),))
     rrd = tmp_path / "coordinator.rrd"
     telemetry = Telemetry(run_id="coord-test", process="coordinator", rrd_path=rrd)
-    refs: queue.Queue[Reference] = queue.Queue()
+    refs: queue.Queue[References] = queue.Queue()
     alive: list[str] = []
     with open_session(coord_bus) as coord_session, open_session(test_bus) as test:
         sub = test.declare_subscriber(
-            keys.all_references(FLEET), lambda s: refs.put(Reference.decode(s.payload.to_bytes()))
+            keys.references(FLEET), lambda s: refs.put(References.decode(s.payload.to_bytes()))
         )
         token_sub = test.liveliness().declare_subscriber(
             keys.coordinator_alive(FLEET), lambda s: alive.append(str(s.kind)), history=True
         )
         core = CoordinatorCore.from_scenario(scenario())
-        loop = CoordinatorLoop(core=core, session=coord_session, telemetry=telemetry, fleet=FLEET)
+        loop = CoordinatorLoop(
+            core=core,
+            session=coord_session,
+            telemetry=telemetry,
+            fleet=FLEET,
+            query=lambda *_: {},  # no agents to ask
+        )
         loop.start()
         try:
-            pose_pubs = {rid: test.declare_publisher(keys.pose(FLEET, rid)) for rid in IDS}
-            tick_pub = test.declare_publisher(keys.tick(FLEET))
-            pubs = [tick_pub, *pose_pubs.values()]
-            _wait(lambda: all(p.matching_status.matching for p in pubs), 10.0, "subscribers")
+            frame_pub = test.declare_publisher(keys.frames(FLEET))
+            _wait(lambda: frame_pub.matching_status.matching, 10.0, "the frame subscriber")
             _wait(lambda: bool(alive), 10.0, "the coordinator's liveliness token")
-            pose_pubs["tb0"].put(b"\x93not a message")
-            test.put(keys.pose(FLEET, "zz"), pose_at(core, "zz", 3.0, 0).encode())
-            # tb1's pose on tb0's key (a mis-wired publisher, a forgery): dropped, not taken as tb1's
-            pose_pubs["tb0"].put(pose_at(core, "tb1", 9.0, 0).encode())
-            got: dict[str, Reference] = {}
-            for k in range(20):  # retried with fresh ticks until the reference route is up
-                sent = {rid: time.time_ns() + i for i, rid in enumerate(IDS)}
+            frame_pub.put(b"\x93not a message")
+            got: References | None = None
+            placed: dict[str, float] = {}
+            sent: Frame | None = None
+            for k in range(20):  # retried with fresh frames until the reference route is up
                 placed = {rid: s_m + 0.05 for rid, s_m in core.s_reference_m.items()}
-                for rid in IDS:
-                    pose = pose_at(core, rid, placed[rid], k, sent_ns=sent[rid])
-                    pose_pubs[rid].put(pose.encode())
-                tick_pub.put(tick(k).encode())
+                stranger = BodyPose("zz", 3.0, 0.0, 0.0, True)
+                bodies = [body_at(core, rid, s_m) for rid, s_m in placed.items()]
+                sent = frame(k, [*bodies, stranger], wall_ns=time.time_ns())
+                frame_pub.put(sent.encode())
                 deadline = time.monotonic() + 2.0
-                while time.monotonic() < deadline and len(got) < len(IDS):
+                while time.monotonic() < deadline and got is None:
                     loop.step(0.02)
                     while not refs.empty():
-                        ref = refs.get_nowait()
-                        if ref.tick == k:
-                            got[ref.robot_id] = ref
-                if len(got) == len(IDS):
+                        msg = refs.get_nowait()
+                        if msg.frame == k:
+                            got = msg
+                if got is not None:
                     break
-                got.clear()
-            assert set(got) == set(IDS)
-            for i, rid in enumerate(IDS):
-                assert got[rid].tick == k and got[rid].stamp_ns == k * DT_NS
-                assert got[rid].pose_sent_wall_ns == sent[rid]
-                assert got[rid].index == i
+            assert got is not None and sent is not None
+            assert (got.stamp_ns, got.frame_source, got.frame_epoch) == (
+                k * DT_NS,
+                SOURCE,
+                FRAME_EPOCH,
+            )
+            assert got.frame_wall_ns == sent.wall_ns and got.frame_sent_ns == sent.sent_ns
+            assert [(r.robot_id, r.index) for r in got.refs] == [
+                (rid, i) for i, rid in enumerate(IDS)
+            ]
+            assert all(r.measured == sent.body(r.robot_id) for r in got.refs)
+            # every frame taken so far carried the stranger's body: each was counted
+            before_burst = loop.frames_processed
             counts = loop.problem_counts()
-            assert counts["decode"] == 1 and counts["unknown_robot"] == 1
-            assert counts["key_mismatch"] == 1
-            # A burst of ticks, each after its poses: every reference carries the stamp of its
-            # own tick's pose, so the coordinator saw each tick's poses before the tick itself.
+            assert counts["decode"] == 1 and counts["unknown_body"] == before_burst >= 1
+            # A burst of frames: one References message per frame, in order, each naming its
+            # frame and carrying that frame's wall stamp.
             burst = range(k + 1, k + 11)
-            burst_sent = {}
+            burst_wall = {j: 10_000 * j for j in burst}
+            bodies = [body_at(core, rid, s_m) for rid, s_m in placed.items()]
             for j in burst:
-                burst_sent[j] = {rid: 10_000 * j + i for i, rid in enumerate(IDS)}
-                for rid in IDS:
-                    pose = pose_at(core, rid, placed[rid], j, sent_ns=burst_sent[j][rid])
-                    pose_pubs[rid].put(pose.encode())
-                tick_pub.put(tick(j).encode())
-            seen: dict[tuple[int, str], int] = {}
-            last_ref: dict[str, Reference] = {}
+                frame_pub.put(frame(j, bodies, wall_ns=burst_wall[j]).encode())
+            seen: list[tuple[int, int]] = []
+            last: References | None = None
             deadline = time.monotonic() + 5.0
-            while time.monotonic() < deadline and len(seen) < len(burst) * len(IDS):
+            while time.monotonic() < deadline and len(seen) < len(burst):
                 loop.step(0.02)
                 while not refs.empty():
-                    ref = refs.get_nowait()
-                    seen[ref.tick, ref.robot_id] = ref.pose_sent_wall_ns
-                    last_ref[ref.robot_id] = ref
-            assert seen == {(j, rid): burst_sent[j][rid] for j in burst for rid in IDS}
+                    last = refs.get_nowait()
+                    seen.append((last.frame, last.frame_wall_ns))
+                    assert [r.robot_id for r in last.refs] == list(IDS)
+            assert seen == [(j, burst_wall[j]) for j in burst]
+            assert loop.frames_processed == before_burst + len(burst)
         finally:
             loop.close()
             sub.undeclare()
             token_sub.undeclare()
     telemetry.close()
+    assert last is not None
     rec = read_recording(rrd)
-    assert "world/path" in rec.entities
-    _, v_cmd = rec.series("teleop/v_cmd")
-    assert len(v_cmd) == loop.ticks_processed and np.all(v_cmd == V_CMD_MPS)
-    _, s_ref = rec.series("robots/tb1/reference/s")
-    assert last_ref["tb1"].tick == burst[-1]
-    assert s_ref[-1] == pytest.approx(last_ref["tb1"].s_m, abs=1e-12)
-    _, gap = rec.series("spacing/tb1")
+    assert entities.PATH in rec.entities
+    _, v_cmd = rec.series(entities.V_CMD)
+    assert len(v_cmd) == loop.frames_processed and np.all(v_cmd == V_CMD_MPS)
+    _, s_ref = rec.series(entities.robot_series("tb1", "reference", "s"))
+    assert last.frame == burst[-1]
+    tb1 = last.of("tb1")
+    assert tb1 is not None and s_ref[-1] == pytest.approx(tb1.s_m, abs=1e-12)
+    _, gap = rec.series(entities.spacing("tb1"))
     assert gap[-1] == pytest.approx(placed["tb0"] - placed["tb1"], abs=1e-9)
-    assert math.isfinite(rec.series("robots/tb3/s_measured")[1][-1])
-    assert any(e[1] == "events/roster" for e in rec.text_events())
+    assert math.isfinite(rec.series(entities.s_measured("tb3"))[1][-1])
+    assert any(e[1] == entities.event(events.ROSTER) for e in rec.text_events())

@@ -15,14 +15,16 @@ import numpy as np
 import pybullet as p
 import pytest
 
-from conga.control import LAIKAGO_LIMITS
+from conga import events
+from conga.kinds import LAIKAGO
 from conga.scenario import load
-from conga.telemetry import Telemetry, read_recording
-from services import report
+from services.report import compute_metrics, format_table
+from services.report.extract import falls
 from services.simulation import locomotion, world
 from services.simulation.firmware import DiffDriveFirmware
 from services.simulation.robots import SPAWNERS, RobotKindError, check_supported, has_fallen
 from services.simulation.world import World
+from services.telemetry import Telemetry, read_recording
 
 try:
     locomotion.check_available()
@@ -123,7 +125,7 @@ def test_the_virtual_drive_is_the_twist_and_the_firmware_clips_to_the_laikago_li
             dog.set_wheel_targets(*fw.wheel_targets(0.0))
             assert dog._target == pytest.approx(twist, abs=1e-12)
         clipped = fw.command(2.0, 0.5, 0.0)  # one common factor keeps the curvature
-        assert clipped.u_mps == pytest.approx(LAIKAGO_LIMITS.u_max_mps)
+        assert clipped.u_mps == pytest.approx(LAIKAGO.limits.u_max_mps)
         assert clipped.omega_radps / clipped.u_mps == pytest.approx(0.25)
         fw.command(0.3, 0.0, 0.0)
         assert fw.wheel_targets(0.6) == (0.0, 0.0)  # the 0.5 s dead-man, like the TB3 firmware
@@ -182,15 +184,16 @@ def test_a_fall_is_a_reported_failure(tmp_path: Path) -> None:
             tel.log_truth(rid, x, 0.0, 0.0)
             tel.log_reference(rid, x, 0.0, 0.0, x + 2.4)
         if k == 15:
-            tel.log_event("fault", report.fall_event("dog1", 1.5))  # what mocap_sim's loop logs
+            fall = events.fall("dog1", 1.5)  # what mocap_sim's loop logs
+            tel.log_event(fall.category, fall.text)
             tel.log_event("fault", "mocap dropout dog0 until 2.000 s")
     tel.close()
     rec = read_recording(rrd)
-    assert report.falls(rec, ("dog0", "dog1")) == {"dog1": pytest.approx(1.5)}
-    metrics = report.compute_metrics(rec, load(scenario), "lockstep")
+    assert falls(rec, ("dog0", "dog1")) == {"dog1": pytest.approx(1.5)}
+    metrics = compute_metrics(rec, load(scenario), "lockstep")
     assert metrics["robots"]["dog1"]["fell"] is True
     assert metrics["robots"]["dog1"]["fell_at_s"] == pytest.approx(1.5)
     assert metrics["robots"]["dog0"]["fell"] is False
-    lines = report.format_table(metrics).splitlines()
+    lines = format_table(metrics).splitlines()
     assert "FAILURE: dog1 (laikago) fell at 1.50 s" in lines
     assert not any("dog0" in line and "FAILURE" in line for line in lines)

@@ -1,4 +1,5 @@
-"""mocap_sim's localisation model: noise statistics, seeding, dropouts, outliers, latency, faults."""
+"""mocap_sim's localisation model: noise statistics, seeding, dropouts, outliers, latency, faults;
+and the Frame messages its measurements make (services/simulation/frames.py)."""
 
 from __future__ import annotations
 
@@ -7,7 +8,9 @@ import math
 import numpy as np
 import pytest
 
+from conga.messages import BodyPose, Frame, checked
 from conga.scenario import parse
+from services.simulation.frames import SOURCE, FrameMaker
 from services.simulation.noise import (
     Measurement,
     MocapModel,
@@ -192,3 +195,41 @@ def test_robot_streams_are_pinned_to_seed_and_id() -> None:
 def test_bad_parameters_are_rejected_naming_the_field(bad: dict[str, float]) -> None:
     with pytest.raises(NoiseError, match=next(iter(bad))):
         NoiseConfig(**bad)  # type: ignore[arg-type]
+
+
+def test_measurements_due_at_a_tick_make_its_frames_oldest_first() -> None:
+    """Each frame is one measured tick (number and stamp), sent at the tick it comes out; a robot
+    without a measurement in it is in it, valid False; ``seq`` counts frames of the epoch."""
+    ids = ("r0", "r1", "r2")
+    maker = FrameMaker(ids, dt_ns=DT_NS, epoch=42)
+
+    def measured(rid: str, tick: int, due: int) -> Measurement:
+        return Measurement(
+            robot_id=rid, tick=tick, due_tick=due, x_m=0.1 * tick, y_m=-1.0, theta_rad=0.5,
+            outlier=False,
+        )  # fmt: skip
+
+    (first,) = maker.frames(0, [measured(rid, 0, 0) for rid in ids])
+    assert checked(first) == first
+    assert (first.seq, first.frame, first.stamp_ns, first.sent_ns) == (0, 0, 0, 0)
+    assert (first.source, first.epoch) == (SOURCE, 42) and first.wall_ns > 0
+    assert first.bodies == tuple(BodyPose(rid, 0.0, -1.0, 0.5, True) for rid in ids)
+    # r1 dropped out of frame 1 (measured at tick 1, out at tick 4: 3 ticks of latency)
+    (second,) = maker.frames(4, [measured("r2", 1, 4), measured("r0", 1, 4)])
+    assert (second.seq, second.frame, second.stamp_ns, second.sent_ns) == (
+        1, 1, DT_NS, 4 * DT_NS,
+    )  # fmt: skip
+    assert second.bodies == (
+        BodyPose("r0", 0.1, -1.0, 0.5, True),
+        BodyPose("r1", 0.0, 0.0, 0.0, False),
+        BodyPose("r2", 0.1, -1.0, 0.5, True),
+    )
+    assert second.body("r1") == BodyPose("r1", 0.0, 0.0, 0.0, False)
+    # A delay window ends: the frames it held back come out together, oldest first.
+    held = [measured(rid, j, 9) for j in (7, 5, 6) for rid in ids]
+    out = maker.frames(9, held)
+    assert [(f.seq, f.frame, f.stamp_ns, f.sent_ns) for f in out] == [
+        (2 + i, j, j * DT_NS, 9 * DT_NS) for i, j in enumerate((5, 6, 7))
+    ]
+    assert all(isinstance(f, Frame) and checked(f) == f for f in out)
+    assert all([b.valid for b in f.bodies] == [True] * 3 for f in out)

@@ -1,4 +1,5 @@
-"""robot_agent: the pure AgentCore (law, watchdogs, estop, filter, frames) and one Zenoh round trip."""
+"""robot_agent: the pure AgentCore (law, stale inputs, estop, filter, frames) and one Zenoh round
+trip of the AgentService."""
 
 from __future__ import annotations
 
@@ -13,33 +14,39 @@ import numpy as np
 import pytest
 import zenoh
 
-from conga import keys
-from conga.control import GAINS, LAIKAGO_LIMITS, TURTLEBOT3_LIMITS, Pose2D, RefState, paper_law
-from conga.geometry import wrap
+from conga import entities, keys
+from conga.agent import AgentConfig, AgentCore
+from conga.control import Command, LawOutput, RefState, paper_law
+from conga.geometry import Pose2D, wrap
+from conga.kinds import LAIKAGO, MIXED_GAINS, TURTLEBOT3
 from conga.messages import (
     AgentStatus,
+    BodyPose,
+    Frame,
     Odometry,
-    Pose,
-    Reference,
+    References,
+    RobotRef,
     Role,
     Status,
     TeleopCommand,
     TeleopKind,
-    Tick,
     VelocityCommand,
 )
 from conga.pose_filter import FilterConfig
 from conga.scenario import load
-from conga.telemetry import Telemetry, read_recording
-from services.common.bus import BusConfig, RateLimitedLog, endpoint, free_ports, open_session
-from services.robot_agent.agent import AgentCore, AgentService
+from services.common.mailbox import RateLimitedLog
+from services.common.zenoh_config import BusConfig, endpoint, free_ports, open_session
 from services.robot_agent.app import main
-from services.robot_agent.config import AgentConfig, from_scenario
-from services.robot_agent.drivers import DriverSettings, SimDriver
+from services.robot_agent.config import LOCKSTEP_WAIT_S, from_scenario
+from services.robot_agent.drivers import DriverSettings
+from services.robot_agent.drivers.sim import SimDriver
+from services.robot_agent.service import AgentService
+from services.telemetry import Telemetry, read_recording
 
 SCENARIO = Path(__file__).resolve().parents[2] / "deploy" / "scenarios" / "tb3_conga.toml"
 DT_NS = round(1e9 / 120)
 RID = "tb0"
+SOURCE = "mocap_sim"
 
 
 def config(**changes: object) -> AgentConfig:
@@ -47,62 +54,44 @@ def config(**changes: object) -> AgentConfig:
         robot_id=RID,
         kind="turtlebot3",
         law="paper",
-        gains=GAINS["turtlebot3"],
-        limits=TURTLEBOT3_LIMITS,
+        gains=TURTLEBOT3.gains,
+        limits=TURTLEBOT3.limits,
     )
     return replace(cfg, **changes)  # type: ignore[arg-type]
 
 
-def pose_msg(tick: int, x: float, y: float, th: float, dt_ns: int = DT_NS) -> Pose:
-    return Pose(
-        seq=tick,
-        stamp_ns=tick * dt_ns,
-        robot_id=RID,
-        x_m=x,
-        y_m=y,
-        theta_rad=th,
-        tick=tick,
-        sent_wall_ns=1_000 + tick,
-    )
+def body(x: float, y: float, th: float, *, valid: bool = True) -> BodyPose:
+    return BodyPose(RID, x, y, th, valid)
 
 
-def ref_msg(
-    tick: int, x: float, y: float, th: float, u: float = 0.15, w: float = 0.3, dt_ns: int = DT_NS
-) -> Reference:
-    return Reference(
-        seq=tick,
-        stamp_ns=tick * dt_ns,
-        robot_id=RID,
-        tick=tick,
-        s_m=1.0,
-        x_m=x,
-        y_m=y,
-        theta_rad=th,
-        u_mps=u,
-        omega_radps=w,
-        kappa_per_m=w / u if u else 0.0,
-        index=0,
-        role=Role.LEADER,
-        pose_sent_wall_ns=2_000 + tick,
-    )
-
-
-def odom_msg(tick: int, x: float, y: float, th: float, dt_ns: int = DT_NS) -> Odometry:
-    return Odometry(
-        seq=tick,
-        stamp_ns=tick * dt_ns,
-        robot_id=RID,
-        x_m=x,
-        y_m=y,
-        theta_rad=th,
-        v_mps=0.0,
-        omega_radps=0.0,
-        tick=tick,
-    )
+def robot_ref(x: float, y: float, th: float, u: float = 0.15, w: float = 0.3) -> RobotRef:
+    return RobotRef(
+        RID, 0, Role.LEADER, 1.0, x, y, th, u, w, w / u if u else 0.0, body(x, y, th)
+    )  # the pose measured in the reference's frame: on it
 
 
 def teleop_msg(kind: TeleopKind, stamp_ns: int, seq: int = 0) -> TeleopCommand:
     return TeleopCommand(seq=seq, stamp_ns=stamp_ns, kind=kind, value=0.0, source="script")
+
+
+def on_frame(
+    core: AgentCore,
+    k: int,
+    measured: BodyPose | None,
+    reference: RobotRef | None,
+    *,
+    reference_frame: int | None = None,
+    dt_ns: int = DT_NS,
+) -> tuple[Command, Status, LawOutput | None]:
+    """Frame k (stamped k * dt); ``reference`` computed from frame ``reference_frame`` (default
+    k)."""
+    ref_k = k if reference_frame is None else reference_frame
+    return core.on_frame(
+        stamp_ns=k * dt_ns,
+        measured=measured,
+        reference=reference,
+        reference_stamp_ns=None if reference is None else ref_k * dt_ns,
+    )
 
 
 # --- the law through the core --------------------------------------------------------------------
@@ -112,11 +101,11 @@ def teleop_msg(kind: TeleopKind, stamp_ns: int, seq: int = 0) -> TeleopCommand:
 @pytest.mark.parametrize("heading", [0.0, 0.7, math.pi / 2, 1.2, -2.5, math.pi])
 def test_on_reference_the_command_is_the_feed_forward(law: str, heading: float) -> None:
     core = AgentCore(config(law=law))
-    cmd, status, out = core.on_tick(
+    cmd, status, out = core.on_frame(
         stamp_ns=0,
-        pose=pose_msg(0, 1.0, 2.0, heading),
-        reference=ref_msg(0, 1.0, 2.0, heading, u=0.15, w=0.3),
-        odometry=None,
+        measured=body(1.0, 2.0, heading),
+        reference=robot_ref(1.0, 2.0, heading, u=0.15, w=0.3),
+        reference_stamp_ns=0,
     )
     assert status is Status.TRACKING
     assert out is not None and not out.saturated
@@ -133,11 +122,11 @@ def test_frame_change_keeps_the_paper_law_regular_across_90_degrees() -> None:
     for k, th in enumerate(headings):
         # 2 cm to the left of the reference, 0.05 rad of heading error
         x, y = 0.02 * -math.sin(th), 0.02 * math.cos(th)
-        cmd, status, out = core.on_tick(
+        cmd, status, out = core.on_frame(
             stamp_ns=k * DT_NS,
-            pose=pose_msg(k, x, y, th + 0.05),
-            reference=ref_msg(k, 0.0, 0.0, float(th), u=0.15, w=0.0),
-            odometry=None,
+            measured=body(x, y, float(th) + 0.05),
+            reference=robot_ref(0.0, 0.0, float(th), u=0.15, w=0.0),
+            reference_stamp_ns=k * DT_NS,
         )
         assert status is Status.TRACKING and out is not None
         assert abs(wrap(th - out.frame_rad)) <= math.pi / 3 + 1e-9
@@ -152,36 +141,38 @@ def test_frame_change_keeps_the_paper_law_regular_across_90_degrees() -> None:
     at_90 = paper_law(
         Pose2D(x_m=-0.02, y_m=0.0, theta_rad=math.pi / 2 + 0.05),
         RefState(x_m=0.0, y_m=0.0, theta_rad=math.pi / 2, u_mps=0.15, omega_radps=0.0),
-        GAINS["turtlebot3"],
-        TURTLEBOT3_LIMITS,
+        TURTLEBOT3.gains,
+        TURTLEBOT3.limits,
         frame_rad=0.0,
     )
     assert abs(at_90.requested.u_mps) > 0.9 and at_90.sent.u_mps < 0.0
 
 
-# --- watchdogs and estop -------------------------------------------------------------------------
+# --- stale inputs and estop ----------------------------------------------------------------------
 
 
-def run_ticks(
+def run_frames(
     core: AgentCore,
-    ticks: range,
-    pose_tick: Callable[[int], int],
-    ref_tick: Callable[[int], int],
+    frames: range,
+    measured_in: Callable[[int], bool],
+    reference_of: Callable[[int], int],
 ) -> dict[int, Status]:
-    """Robot at rest on a reference at the origin; inputs come from the ticks the callables say."""
+    """Robot at rest on a reference at the origin; ``measured_in(k)``: whether frame k has the
+    robot (else its body is lost, valid=False); ``reference_of(k)``: the frame the newest
+    references were computed from."""
     out = {}
-    for k in ticks:
-        pt, rt = pose_tick(k), ref_tick(k)
-        cmd, status, _ = core.on_tick(
-            stamp_ns=k * DT_NS,
-            pose=pose_msg(pt, 0.0, 0.0, 0.0),
-            reference=ref_msg(rt, 0.0, 0.0, 0.0, u=0.1, w=0.0),
-            odometry=None,
+    for k in frames:
+        cmd, status, _ = on_frame(
+            core,
+            k,
+            body(0.0, 0.0, 0.0, valid=measured_in(k)),
+            robot_ref(0.0, 0.0, 0.0, u=0.1, w=0.0),
+            reference_frame=reference_of(k),
         )
         if status is not Status.TRACKING:
             assert (cmd.u_mps, cmd.omega_radps) == (0.0, 0.0)
-        else:
-            assert cmd.u_mps == pytest.approx(0.1)
+        else:  # an older reference is driven on to the measurement's instant: at least u*
+            assert cmd.u_mps >= 0.1 - 1e-9
         out[k] = status
     return out
 
@@ -201,19 +192,20 @@ def transitions(statuses: dict[int, Status]) -> list[tuple[int, Status]]:
 def test_stale_input_commands_zero_logs_once_and_recovers(
     what: str, status: Status, caplog: pytest.LogCaptureFixture
 ) -> None:
-    """The input stops at tick 100 and comes back at tick 200 (120 Hz, stale after 0.2 s)."""
+    """The input's last one is of frame 100, it comes back at frame 200 (120 Hz, stale after
+    0.2 s of frame time)."""
     core = AgentCore(config())
+
+    def lost(k: int) -> bool:
+        return not 100 < k < 200
 
     def frozen(k: int) -> int:
         return 100 if 100 <= k < 200 else k
 
-    def live(k: int) -> int:
-        return k
-
-    feeds = (frozen, live) if what == "pose" else (live, frozen)
-    with caplog.at_level(logging.INFO, logger="services.robot_agent.agent"):
-        statuses = run_ticks(core, range(260), *feeds)
-    # 24 ticks are 0.19999999 s: still fresh; the 25th is stale
+    feeds = (lost, lambda k: k) if what == "pose" else (lambda k: True, frozen)
+    with caplog.at_level(logging.INFO, logger="conga.agent"):
+        statuses = run_frames(core, range(260), *feeds)
+    # 24 frames are 0.19999999 s: still fresh; the 25th is stale
     assert transitions(statuses) == [(0, Status.TRACKING), (125, status), (200, Status.TRACKING)]
     warned = [r for r in caplog.records if f"{what} stale" in r.getMessage()]
     recovered = [r for r in caplog.records if f"{what} fresh again" in r.getMessage()]
@@ -224,23 +216,21 @@ def test_stale_input_commands_zero_logs_once_and_recovers(
 
 def test_no_input_yet_is_stale_pose_first() -> None:
     core = AgentCore(config())
-    cmd, status, out = core.on_tick(stamp_ns=0, pose=None, reference=None, odometry=None)
+    cmd, status, out = on_frame(core, 0, None, None)
     assert (cmd.u_mps, cmd.omega_radps, status, out) == (0.0, 0.0, Status.STALE_POSE, None)
-    _, status, _ = core.on_tick(
-        stamp_ns=DT_NS, pose=pose_msg(1, 0.0, 0.0, 0.0), reference=None, odometry=None
-    )
+    _, status, _ = on_frame(core, 1, body(0.0, 0.0, 0.0), None)
     assert status is Status.STALE_REFERENCE
 
 
 def test_estop_latches_until_release(caplog: pytest.LogCaptureFixture) -> None:
     core = AgentCore(config())
-    # scripted commands arrive early and apply at the first tick stamped at or after them
+    # scripted commands arrive early and apply at the first frame stamped at or after them
     core.teleop(teleop_msg(TeleopKind.ESTOP, stamp_ns=120 * DT_NS, seq=0))
     core.teleop(teleop_msg(TeleopKind.RESUME, stamp_ns=150 * DT_NS, seq=1))  # not a release
     core.teleop(teleop_msg(TeleopKind.ESTOP, stamp_ns=180 * DT_NS, seq=2))  # already latched
     core.teleop(teleop_msg(TeleopKind.RELEASE, stamp_ns=240 * DT_NS, seq=3))
-    with caplog.at_level(logging.INFO, logger="services.robot_agent.agent"):
-        statuses = run_ticks(core, range(300), lambda k: k, lambda k: k)
+    with caplog.at_level(logging.INFO, logger="conga.agent"):
+        statuses = run_frames(core, range(300), lambda k: True, lambda k: k)
     assert transitions(statuses) == [
         (0, Status.TRACKING),
         (120, Status.ESTOP),
@@ -263,11 +253,12 @@ def filter_run(
     outlier_prob: float = 0.0,
     seed: int = 3,
 ) -> tuple[np.ndarray, np.ndarray, AgentCore]:
-    """UWB-grade mocap (50 Hz, 0.1 m, 0.05 rad) + odometry with a 1 % scale error.
+    """UWB-grade localisation (50 Hz, 0.1 m, 0.05 rad) + odometry with a 1 % scale error.
 
     The robot drives at ``speed_mps``; its reference at ``ref_speed_mps`` (default: the same).
+    Odometry and frames come at the same instants here (their stamps align them).
 
-    Returns the estimate's (x, y) errors and the raw fixes' distance errors per tick, and the core.
+    Returns the estimate's (x, y) errors and the raw fixes' distance errors per frame, the core.
     """
     rng = np.random.default_rng(seed)
     core = AgentCore(config(filter=FilterConfig.for_noise(0.1)))
@@ -284,11 +275,13 @@ def filter_run(
         odom_d = 1.01 * speed_mps * t
         ref_u = speed_mps if ref_speed_mps is None else ref_speed_mps
         rx, ry = x0 + ref_u * t * math.cos(th), y0 + ref_u * t * math.sin(th)
-        core.on_tick(
-            stamp_ns=k * UWB_DT_NS,
-            pose=pose_msg(k, mx, my, mth, dt_ns=UWB_DT_NS),
-            reference=ref_msg(k, rx, ry, th, u=ref_u, w=0.0, dt_ns=UWB_DT_NS),
-            odometry=odom_msg(k, odom_d, 0.0, 0.0, dt_ns=UWB_DT_NS),
+        core.on_odometry(k * UWB_DT_NS, (odom_d, 0.0, 0.0))
+        on_frame(
+            core,
+            k,
+            body(float(mx), float(my), float(mth)),
+            robot_ref(rx, ry, th, u=ref_u, w=0.0),
+            dt_ns=UWB_DT_NS,
         )
         est = core.estimate
         assert est is not None
@@ -317,7 +310,7 @@ def test_filter_rejects_outliers() -> None:
 
 def test_filter_does_not_drift_when_the_robot_is_stalled() -> None:
     """Wheels blocked: the reference runs on and the agent commands full speed, but odometry
-    stays put while the mocap fixes scatter around the robot."""
+    stays put while the localisation's fixes scatter around the robot."""
     est_xy, _, _ = filter_run(0.0, ref_speed_mps=0.18)
     est = np.hypot(est_xy[:, 0], est_xy[:, 1])
     assert float(np.max(est[100:])) < 0.06
@@ -327,18 +320,15 @@ def test_filter_does_not_drift_when_the_robot_is_stalled() -> None:
 
 
 def test_delayed_measurement_is_brought_forward_with_odometry() -> None:
-    """Optical mocap (no blending) with 3 ticks of latency: the estimate is where the robot is now."""
+    """Optical mocap (no blending) with 3 frames of latency: frame k - 3 (stamped when it was
+    measured) arrives with the odometry of k; the estimate is where the robot is now."""
     core = AgentCore(config(filter=FilterConfig()))
     speed, lag = 0.18, 3
     errors = []
     for k in range(lag, 200):
         t, t_meas = k * DT_NS * 1e-9, (k - lag) * DT_NS * 1e-9
-        core.on_tick(
-            stamp_ns=k * DT_NS,
-            pose=pose_msg(k - lag, speed * t_meas, 0.0, 0.0),
-            reference=ref_msg(k, speed * t, 0.0, 0.0),
-            odometry=odom_msg(k, speed * t, 0.0, 0.0),
-        )
+        core.on_odometry(k * DT_NS, (speed * t, 0.0, 0.0))
+        on_frame(core, k - lag, body(speed * t_meas, 0.0, 0.0), robot_ref(speed * t_meas, 0.0, 0.0))
         est = core.estimate
         assert est is not None
         errors.append(abs(est.x_m - speed * t))
@@ -350,34 +340,70 @@ def test_delayed_measurement_is_brought_forward_with_odometry() -> None:
 
 def test_unknown_robot_fails_fast(caplog: pytest.LogCaptureFixture) -> None:
     assert main([str(SCENARIO), "--robot", "r9", "--no-rrd"]) == 2
-    assert "robot id 'r9' is not in tb3_conga.toml; known: tb0, tb1, tb2, tb3" in caplog.text
+    assert (
+        "tb3_conga.toml: robot id 'r9' is not in scenario 'tb3_conga'; known: tb0, tb1, tb2, tb3"
+        in caplog.text
+    )
 
 
 def test_a_laikago_gets_its_limits_and_the_mixed_gains_in_a_mixed_line(tmp_path: Path) -> None:
     scenario = tmp_path / "dogs.toml"
     robots = '[[robots]]\nid = "dog0"\nkind = "laikago"\n'
     scenario.write_text("[fleet]\nspacing_m = 1.0\nspeed_mps = 0.2\n" + robots)
-    cfg = from_scenario(load(scenario), scenario, "dog0")
-    assert (cfg.kind, cfg.limits, cfg.gains) == ("laikago", LAIKAGO_LIMITS, GAINS["laikago"])
+    cfg = from_scenario(load(scenario), scenario, "dog0").agent
+    assert (cfg.kind, cfg.limits, cfg.gains) == ("laikago", LAIKAGO.limits, LAIKAGO.gains)
     scenario.write_text(
         "[fleet]\nspacing_m = 1.0\nspeed_mps = 0.2\n" + robots + '[[robots]]\nid = "tb"\n'
     )
-    cfg = from_scenario(load(scenario), scenario, "dog0")
-    assert (cfg.limits, cfg.gains) == (LAIKAGO_LIMITS, GAINS["mixed"])
+    cfg = from_scenario(load(scenario), scenario, "dog0").agent
+    assert (cfg.limits, cfg.gains) == (LAIKAGO.limits, MIXED_GAINS)
+    tb = from_scenario(load(scenario), scenario, "tb").agent
+    assert (tb.kind, tb.limits, tb.gains) == ("turtlebot3", TURTLEBOT3.limits, MIXED_GAINS)
 
 
 def test_config_from_scenario() -> None:
     cfg = from_scenario(load(SCENARIO), SCENARIO, "tb2", stale_s=0.3, law="frenet")
-    assert (cfg.robot_id, cfg.kind, cfg.law, cfg.stale_ns) == ("tb2", "turtlebot3", "frenet", 3e8)
-    assert cfg.gains == GAINS["turtlebot3"] and cfg.limits == TURTLEBOT3_LIMITS
-    assert cfg.filter == FilterConfig()  # optical profile: trust each fix
+    a = cfg.agent
+    assert (a.robot_id, a.kind, a.law, a.stale_ns) == ("tb2", "turtlebot3", "frenet", 3e8)
+    assert a.gains == TURTLEBOT3.gains and a.limits == TURTLEBOT3.limits
+    assert a.filter == FilterConfig()  # optical profile: trust each fix
+    # the service's own: lockstep waits long for references, and its watchdog (wall time) waits
+    # longer still; realtime: 0.25 s (the issue's bar is 0.3 s)
+    assert (cfg.robot_id, cfg.clock, cfg.driver) == ("tb2", "lockstep", "sim")
+    assert (cfg.reference_wait_s, cfg.watchdog_s) == (0.5, 1.0)
+    assert cfg.bounds_m == (-100.0, -100.0, 100.0, 100.0)  # the default site
+    realtime = from_scenario(load(SCENARIO), SCENARIO, "tb2", clock="realtime")
+    assert realtime.reference_wait_s == pytest.approx(0.5 / 120)  # half a frame period
+    assert realtime.watchdog_s == 0.25
 
 
 # --- over Zenoh ----------------------------------------------------------------------------------
 
 
+def frame_msg(k: int, x: float, y: float, th: float) -> Frame:
+    return Frame(
+        seq=k, stamp_ns=k * DT_NS, source=SOURCE, epoch=1, frame=k, sent_ns=k * DT_NS,
+        wall_ns=1_000 + k, bodies=(body(x, y, th), BodyPose("tb1", 9.0, 9.0, 0.0, True)),
+    )  # fmt: skip
+
+
+def refs_msg(k: int, *refs: RobotRef) -> References:
+    return References(
+        seq=k, stamp_ns=k * DT_NS, epoch=2, frame_source=SOURCE, frame_epoch=1, frame=k,
+        frame_sent_ns=k * DT_NS, frame_wall_ns=1_000 + k, path_id=0, v_cmd_mps=0.15,
+        v_line_mps=0.15, estop=False, refs=refs,
+    )  # fmt: skip
+
+
+def odom_msg(k: int, x: float, robot: str = RID) -> Odometry:
+    return Odometry(
+        seq=k, stamp_ns=k * DT_NS, robot_id=robot, epoch=3, x_m=x, y_m=0.0, theta_rad=0.0,
+        v_mps=0.0, omega_radps=0.0,
+    )  # fmt: skip
+
+
 class Bus:
-    """The test's own session: plays mocap_sim and the coordinator, collects what the agent sends."""
+    """The test's own session: plays mocap_sim and the coordinator; collects the agent's output."""
 
     def __init__(self, session: zenoh.Session, fleet: str) -> None:
         self.session, self.fleet = session, fleet
@@ -401,9 +427,14 @@ class Bus:
     def put(self, key: str, payload: bytes) -> None:
         self.session.put(key, payload)
 
+    def answers(self) -> list[VelocityCommand]:
+        """Commands answering a frame (start()'s, the watchdog's and close()'s stops carry no
+        frame wall time)."""
+        return [c for c in self.commands if c.frame_wall_ns != 0]
+
 
 class FakeWall:
-    """The agent's wall clock for waiting on references; moves only when a test says so."""
+    """The agent's wall clock (reference wait, watchdog); moves only when a test says so."""
 
     def __init__(self) -> None:
         self.now_s = 0.0
@@ -435,7 +466,7 @@ def agent_on_bus(tmp_path: Path, wall: FakeWall) -> Iterator[tuple[AgentService,
         bus = Bus(bus_session, fleet)
         cfg = from_scenario(load(SCENARIO), SCENARIO, RID)
         problems = RateLimitedLog(logging.getLogger("test"))
-        settings = DriverSettings(fleet=fleet, robot_id=RID, limits=cfg.limits)
+        settings = DriverSettings(fleet=fleet, robot_id=RID, limits=cfg.agent.limits)
         telemetry = Telemetry(
             run_id="test", process=f"robot_agent_{RID}", rrd_path=tmp_path / "a.rrd"
         )
@@ -460,98 +491,125 @@ def agent_on_bus(tmp_path: Path, wall: FakeWall) -> Iterator[tuple[AgentService,
                 sub.undeclare()
 
 
-def test_tick_pose_reference_in_command_out_and_close_stops(
+def test_frame_and_references_in_command_out_and_close_stops(
     agent_on_bus: tuple[AgentService, Bus, Telemetry], tmp_path: Path
 ) -> None:
     service, bus, telemetry = agent_on_bus
     f = bus.fleet
     token = bus.session.liveliness().declare_token(keys.coordinator_alive(f))
-    bus.put(keys.pose(f, RID), b"\x93garbage")
-    bus.put(keys.pose(f, RID), replace(pose_msg(5, 9.0, 9.0, 0.0), robot_id="tb1").encode())
-    tick = 5
-    ref = ref_msg(tick, 1.0, 2.0, 0.4, u=0.15, w=0.3)
-    bus.put(keys.pose(f, RID), pose_msg(tick, 1.0, 2.0, 0.4).encode())
-    bus.put(keys.odom(f, RID), odom_msg(tick, 0.0, 0.0, 0.0).encode())
-    bus.put(keys.tick(f), Tick(seq=tick, stamp_ns=tick * DT_NS, tick=tick, dt_ns=DT_NS).encode())
-    bus.put(keys.reference(f, RID), ref.encode())
-    pump(service, lambda: bool(bus.commands))
-    (cmd,) = bus.commands
-    assert (cmd.tick, cmd.stamp_ns, cmd.pose_sent_wall_ns) == (5, 5 * DT_NS, ref.pose_sent_wall_ns)
-    assert cmd.status is Status.TRACKING
-    assert (cmd.u_mps, cmd.omega_radps) == pytest.approx((0.15, 0.3), abs=1e-12)
-    assert service.problems.counts.get("decode", 0) >= 1  # garbage dropped, counted
-    assert service.problems.counts.get("unknown_robot", 0) >= 1
+    pump(service, lambda: service.coordinator_alive is True)
+    bus.put(keys.frames(f), b"\x93garbage")
+    other = RobotRef("tb1", 1, Role.FOLLOWER, 0.0, 9.0, 9.0, 0.0, 0.1, 0.0, 0.0, body(9.0, 9.0, 0))
+    bus.put(keys.references(f), refs_msg(3, other).encode())  # no reference for tb0 in it
+    bus.put(keys.odom(f, RID), odom_msg(3, 9.0, robot="tb1").encode())  # on tb0's key
+    # frame 4: its references first (they carry the measured pose: they stand for the frame)
+    on_it = robot_ref(1.0, 2.0, 0.4)
+    bus.put(keys.odom(f, RID), odom_msg(4, 0.0).encode())
+    bus.put(keys.references(f), refs_msg(4, on_it, other).encode())
+    bus.put(keys.frames(f), frame_msg(4, 1.0, 2.0, 0.4).encode())
+    pump(service, lambda: bool(bus.answers()))
+    # frame 5: the usual order (odometry, the frame, then the references computed from it)
+    k = 5
+    frame = frame_msg(k, 1.0, 2.0, 0.4)
+    bus.put(keys.odom(f, RID), odom_msg(k, 0.0).encode())
+    bus.put(keys.frames(f), frame.encode())
+    bus.put(keys.references(f), refs_msg(k, on_it, other).encode())
+    pump(service, lambda: len(bus.answers()) == 2)
+    for cmd, frame_k in zip(bus.answers(), (4, k), strict=True):
+        assert (cmd.frame_source, cmd.frame_epoch, cmd.frame) == (SOURCE, 1, frame_k)
+        assert (cmd.stamp_ns, cmd.frame_wall_ns) == (frame_k * DT_NS, 1_000 + frame_k)
+        assert cmd.status is Status.TRACKING
+        assert (cmd.u_mps, cmd.omega_radps) == pytest.approx((0.15, 0.3), abs=1e-12)
+    counts = service.problems.counts
+    assert counts.get("decode", 0) >= 1  # garbage dropped, counted
+    assert counts.get("not_mine", 0) >= 1  # references without this robot's
+    assert counts.get("key_mismatch", 0) >= 1  # another robot's odometry on this robot's key
     pump(service, lambda: bool(bus.statuses))
     assert bus.statuses[0].status is Status.TRACKING and bus.statuses[0].last_s_m == 1.0
 
     service.close()
     deadline = time.monotonic() + 10.0
-    while len(bus.commands) < 2 or zenoh.SampleKind.DELETE not in bus.alive:
+    while not any(c.frame == k and c.frame_wall_ns == 0 for c in bus.commands) or (
+        zenoh.SampleKind.DELETE not in bus.alive
+    ):
         assert time.monotonic() < deadline, "no stop command / token still alive"
         time.sleep(0.02)
     stop = bus.commands[-1]
-    assert (stop.u_mps, stop.omega_radps, stop.status, stop.tick) == (0.0, 0.0, Status.STOPPED, 5)
-    assert stop.pose_sent_wall_ns == 0  # no latency sample in a stop
+    assert (stop.u_mps, stop.omega_radps, stop.status, stop.frame) == (0.0, 0.0, Status.STOPPED, k)
+    assert stop.frame_wall_ns == 0  # no latency sample in a stop
     token.undeclare()
     telemetry.close()
     rec = read_recording(tmp_path / "a.rrd")
-    t_ns, u = rec.series(f"robots/{RID}/cmd/u")
-    assert list(t_ns) == [5 * DT_NS, 5 * DT_NS] and list(u) == pytest.approx([0.15, 0.0])
+    t_ns, u = rec.series(entities.robot_series(RID, "cmd", "u"))
+    assert list(t_ns) == [4 * DT_NS, k * DT_NS, k * DT_NS]
+    assert list(u) == pytest.approx([0.15, 0.15, 0.0])
 
 
-def test_without_a_coordinator_the_agent_answers_the_tick_with_zero(
+def test_without_a_coordinator_the_agent_answers_the_frame_with_zero(
     agent_on_bus: tuple[AgentService, Bus, Telemetry],
 ) -> None:
-    """No coordinator token: the agent does not wait for a reference (lockstep must go on)."""
+    """No coordinator token: the agent does not wait for references (lockstep must go on)."""
     service, bus, _ = agent_on_bus
     f = bus.fleet
     token = bus.session.liveliness().declare_token(keys.coordinator_alive(f))
     pump(service, lambda: service.coordinator_alive is True)
     token.undeclare()
     pump(service, lambda: service.coordinator_alive is False)
-    bus.put(keys.pose(f, RID), pose_msg(3, 0.0, 0.0, 0.0).encode())
-    bus.put(keys.tick(f), Tick(seq=3, stamp_ns=3 * DT_NS, tick=3, dt_ns=DT_NS).encode())
-    pump(service, lambda: bool(bus.commands))
-    (cmd,) = bus.commands
-    assert (cmd.tick, cmd.u_mps, cmd.omega_radps) == (3, 0.0, 0.0)
+    bus.put(keys.frames(f), frame_msg(3, 0.0, 0.0, 0.0).encode())
+    pump(service, lambda: bool(bus.answers()))
+    (cmd,) = bus.answers()
+    assert (cmd.frame, cmd.u_mps, cmd.omega_radps) == (3, 0.0, 0.0)
     assert cmd.status is Status.STALE_REFERENCE
 
 
 def test_a_missing_reference_is_waited_for_once(
     agent_on_bus: tuple[AgentService, Bus, Telemetry], wall: FakeWall
 ) -> None:
-    """Coordinator alive but silent: wait reference_wait_s once, then answer each tick at once."""
+    """Coordinator alive but silent: wait reference_wait_s once, then answer each frame at once,
+    until references come on time again (here: before their frame, which they stand for)."""
     service, bus, _ = agent_on_bus
     f = bus.fleet
     token = bus.session.liveliness().declare_token(keys.coordinator_alive(f))
     pump(service, lambda: service.coordinator_alive is True)
+    on_it = robot_ref(0.0, 0.0, 0.0, u=0.1, w=0.0)
 
-    def tick(k: int, with_reference: bool) -> None:
-        bus.put(keys.pose(f, RID), pose_msg(k, 0.0, 0.0, 0.0).encode())
-        if with_reference:
-            bus.put(keys.reference(f, RID), ref_msg(k, 0.0, 0.0, 0.0, u=0.1, w=0.0).encode())
-        bus.put(keys.tick(f), Tick(seq=k, stamp_ns=k * DT_NS, tick=k, dt_ns=DT_NS).encode())
+    def frame(k: int, references: str | None) -> None:
+        if references == "before":
+            bus.put(keys.references(f), refs_msg(k, on_it).encode())
+        bus.put(keys.frames(f), frame_msg(k, 0.0, 0.0, 0.0).encode())
+        if references == "after":
+            bus.put(keys.references(f), refs_msg(k, on_it).encode())
 
     def commanded(k: int) -> Callable[[], bool]:
-        return lambda: any(c.tick == k for c in bus.commands)
+        return lambda: any(c.frame == k for c in bus.answers())
 
-    tick(1, with_reference=True)
+    def arrived(k: int) -> Callable[[], bool]:
+        return lambda: service.inputs.frame is not None and service.inputs.frame.frame.frame == k
+
+    frame(0, "before")
+    pump(service, commanded(0))
+    frame(1, "after")
     pump(service, commanded(1))
-    tick(2, with_reference=False)
-    pump(service, lambda: service.waiting_tick == 2)
+    frame(2, None)
+    pump(service, arrived(2))
     for _ in range(10):
         service.step(0.01)
-    assert not commanded(2)()  # held back: the reference of tick 2 may still come
-    wall.now_s += service.core.cfg.reference_wait_s
+    assert not commanded(2)()  # held back: the references of frame 2 may still come
+    wall.now_s += LOCKSTEP_WAIT_S
     pump(service, commanded(2))
-    tick(3, with_reference=False)
+    frame(3, None)
     pump(service, commanded(3))  # no second wait (the clock did not move)
-    tick(4, with_reference=True)  # on time again...
+    frame(4, "before")  # on time again...
     pump(service, commanded(4))
-    tick(5, with_reference=False)  # ...so the next missing one is waited for again
-    pump(service, lambda: service.waiting_tick == 5)
+    frame(5, None)  # ...so the next missing one is waited for again
+    pump(service, arrived(5))
+    for _ in range(10):
+        service.step(0.01)
     assert not commanded(5)()
-    assert [(c.tick, c.status, c.u_mps) for c in bus.commands] == [
-        (k, Status.TRACKING, pytest.approx(0.1)) for k in (1, 2, 3, 4)
-    ]
+    answers = bus.answers()
+    assert [(c.frame, c.status) for c in answers] == [(k, Status.TRACKING) for k in range(5)]
+    # on time: u*; frames 2 and 3 from frame 1's references, driven on to their instants: the
+    # robot (at rest here) is behind them, so a little faster
+    assert [c.u_mps == pytest.approx(0.1) for c in answers] == [True, True, False, False, True]
+    assert all(0.1 < c.u_mps < 0.11 for c in answers[2:4])
     token.undeclare()

@@ -15,7 +15,10 @@ from collections.abc import Iterator
 import numpy as np
 import pytest
 
-from conga import telemetry as tm
+import services.telemetry as tm
+from conga import entities
+from conga.kinds import KINDS, LAIKAGO, TURTLEBOT3, Shape
+from services.telemetry.writer import GENERIC_SHAPE
 
 RUN_ID = "run-20260101-120000"
 ROBOTS = ("r0", "r1")
@@ -132,7 +135,7 @@ def test_series_values_and_stamps_are_exact_after_merge(two_process_run: dict[st
     assert isinstance(truth, np.ndarray) and isinstance(agent, np.ndarray)
     for j, rid in enumerate(ROBOTS):
         for i, name in enumerate(("x", "y", "theta")):
-            t, v = data.series(tm.robot_series_path(rid, "truth", name))
+            t, v = data.series(entities.robot_series(rid, "truth", name))
             assert t.dtype == np.int64 and v.dtype == np.float64
             np.testing.assert_array_equal(t, t_mocap)
             np.testing.assert_array_equal(v, truth[j, :, i])
@@ -157,7 +160,7 @@ def test_series_values_and_stamps_are_exact_after_merge(two_process_run: dict[st
 
 
 def _truth_series() -> list[str]:
-    return [tm.robot_series_path(r, "truth", n) for r in ROBOTS for n in ("x", "y", "theta")]
+    return [entities.robot_series(r, "truth", n) for r in ROBOTS for n in ("x", "y", "theta")]
 
 
 def test_text_events_entity_paths_and_unknown_series(two_process_run: dict[str, object]) -> None:
@@ -182,6 +185,10 @@ def test_text_events_entity_paths_and_unknown_series(two_process_run: dict[str, 
         "events/mode",
     }
     assert documented <= set(data.entity_paths())
+    built = {entities.WORLD, entities.GROUND, entities.PATH, entities.event("run")}
+    built |= {entities.world_robot(r, leaf) for r in ROBOTS for leaf in ("truth", "trail")}
+    built |= {entities.world_robot("r1", "measured"), entities.process("launcher")}
+    assert built <= documented  # the writer's paths are the library's
     assert not any(e.startswith("/") or e.startswith("__") for e in data.entity_paths())
     with pytest.raises(tm.TelemetryError, match="robots/r9/errors/e1"):
         data.series("robots/r9/errors/e1")
@@ -206,14 +213,22 @@ def test_truth_pose_and_bounded_trail_are_logged_as_geometry(
             trail_lengths += [
                 len(row[0]) for row in batch.column("LineStrips3D:strips").to_pylist()
             ]
+    # The map's shapes are decimated: a row whenever 0.1 s of sim_time passed since the last one.
+    stamps = two_process_run["t_mocap"]
+    assert isinstance(stamps, np.ndarray)
+    shown = [0]
+    for k in range(1, len(stamps)):
+        if stamps[k] - stamps[shown[-1]] >= 100_000_000:
+            shown.append(k)
+    assert 25 <= len(shown) <= 40  # ~3.3 s of stamps
     xyz = np.array(translations)
-    np.testing.assert_allclose(xyz[:, :2], truth[0, :, :2], atol=1e-6)
+    np.testing.assert_allclose(xyz[:, :2], truth[0, shown, :2], atol=1e-6)
     np.testing.assert_array_equal(xyz[:, 2], 0.0)
     theta = 2.0 * np.arctan2(np.array(quaternions)[:, 2], np.array(quaternions)[:, 3])
-    np.testing.assert_allclose(np.angle(np.exp(1j * (theta - truth[0, :, 2]))), 0.0, atol=1e-6)
+    np.testing.assert_allclose(np.angle(np.exp(1j * (theta - truth[0, shown, 2]))), 0.0, atol=1e-6)
     # Random-walk truth moves > trail spacing every tick, so the trail fills up to its bound.
     assert max(trail_lengths) == 200
-    assert 10 <= len(trail_lengths) <= 40  # about one per 0.2 s flush over ~3.3 s
+    assert 4 <= len(trail_lengths) <= 16  # about one per 0.5 s flush over ~3.3 s (and 64 rows)
 
 
 # --- real processes -------------------------------------------------------------------------------
@@ -221,7 +236,7 @@ def test_truth_pose_and_bounded_trail_are_logged_as_geometry(
 _WRITER = textwrap.dedent(
     """
     import pathlib, sys
-    from conga.telemetry import Telemetry
+    from services.telemetry import Telemetry
     run_id, process, path, offset = sys.argv[1:5]
     offset = int(offset)
     tel = Telemetry(run_id=run_id, process=process, rrd_path=pathlib.Path(path))
@@ -355,7 +370,8 @@ def test_bad_inputs_fail_fast_with_named_error(tmp_path: pathlib.Path) -> None:
         with pytest.raises(tm.TelemetryError, match=">= 0"):
             tel.set_time(-1)
         tel.set_time(0)
-        with pytest.raises(tm.TelemetryError, match="robot id 'r 0'"):
+        # entity paths are conga.entities': a bad id is its EntityError, naming the id
+        with pytest.raises(entities.EntityError, match="robot id 'r 0'"):
             tel.log_command("r 0", 0.0, 0.0)
         with pytest.raises(tm.TelemetryError, match="shape"):
             tel.log_path(np.zeros((5, 3)))
@@ -376,12 +392,14 @@ def test_disabled_telemetry_writes_nothing(tmp_path: pathlib.Path) -> None:
 
 
 def test_shapes_and_blueprint() -> None:
-    assert tm.shape_for_kind("turtlebot3") == tm.RobotShape(
-        length_m=0.14, width_m=0.14, height_m=0.19
-    )
-    assert tm.shape_for_kind("laikago") == tm.RobotShape(length_m=0.6, width_m=0.3, height_m=0.4)
-    assert tm.shape_for_kind("hovercraft") is tm.GENERIC_SHAPE
+    assert tm.shape_for_kind("turtlebot3") == Shape(length_m=0.14, width_m=0.14, height_m=0.19)
+    assert tm.shape_for_kind("laikago") == Shape(length_m=0.6, width_m=0.3, height_m=0.4)
+    assert tm.shape_for_kind("turtlebot3") is TURTLEBOT3.shape
+    assert tm.shape_for_kind("laikago") is LAIKAGO.shape
+    assert all(tm.shape_for_kind(name) is kind.shape for name, kind in KINDS.items())
+    assert tm.shape_for_kind("hovercraft") is GENERIC_SHAPE
+    assert Shape(length_m=0.3, width_m=0.3, height_m=0.3) == GENERIC_SHAPE
     assert tm.viewer_url(9877) == "rerun+http://127.0.0.1:9877/proxy"
     assert tm.default_blueprint(["r0", "r1", "r2"]) is not None
-    with pytest.raises(tm.TelemetryError):
+    with pytest.raises(entities.EntityError, match="robot id 'bad/id'"):
         tm.default_blueprint(["bad/id"])

@@ -1,4 +1,5 @@
-"""teleop: script timing, key mapping, the terminal reader (pty), and the loop over Zenoh."""
+"""teleop: script timing, key mapping and the keyboard's cap per line, the terminal reader (pty),
+and the loop over Zenoh (its clock: the coordinator's CoordinatorStatus)."""
 
 from __future__ import annotations
 
@@ -19,11 +20,12 @@ import pytest
 import zenoh
 
 from conga import keys
-from conga.messages import TeleopCommand, TeleopKind, Tick
+from conga.coordinator.teleop import AHEAD, MAX_SEQ_AHEAD, TeleopIntake
+from conga.messages import CoordinatorStatus, TeleopCommand, TeleopKind
 from conga.scenario import TeleopStep, load
-from conga.telemetry import Telemetry, read_recording
-from services.common.bus import BusConfig, endpoint, free_ports, open_session
-from services.teleop.app import TeleopLoop
+from services.common.zenoh_config import BusConfig, endpoint, free_ports, open_session
+from services.telemetry import Telemetry, read_recording
+from services.teleop.app import TeleopLoop, bindings_from, build_parser
 from services.teleop.keyboard import (
     KeyAction,
     KeyBindings,
@@ -36,7 +38,8 @@ from services.teleop.keyboard import (
 from services.teleop.script import Planned, ScriptPlayer, ScriptSource, schedule
 
 REPO = Path(__file__).resolve().parents[2]
-SCENARIO = REPO / "deploy" / "scenarios" / "tb3_conga.toml"
+SCENARIOS = REPO / "deploy" / "scenarios"
+SCENARIO = SCENARIOS / "tb3_conga.toml"
 DT_NS = round(1e9 / 120)
 S = 1_000_000_000
 
@@ -130,6 +133,23 @@ def test_key_steps_follow_the_bindings() -> None:
     assert key_to_action("w", 0.1, b) == KeyAction(kind=TeleopKind.SPEED, value=0.15)
     with pytest.raises(KeyboardError, match="turn_step_rad"):
         KeyBindings(turn_step_rad=0.0)
+
+
+@pytest.mark.parametrize(
+    ("scenario", "cap_mps"),
+    [("laikago_conga.toml", 1.0), ("mixed_conga.toml", 0.22), ("tb3_conga.toml", 0.22)],
+)
+def test_the_keyboard_may_ask_up_to_the_lines_slowest_kind(scenario: str, cap_mps: float) -> None:
+    ns = build_parser().parse_args([str(SCENARIOS / scenario), "--keyboard"])
+    bindings = bindings_from(ns, load(SCENARIOS / scenario))
+    assert bindings.max_speed_mps == pytest.approx(cap_mps)
+    assert (bindings.turn_step_rad, bindings.speed_step_mps) == (0.2, 0.02)
+    up = KeyAction(kind=TeleopKind.SPEED, value=cap_mps)
+    assert key_to_action("w", cap_mps - 0.01, bindings) == up  # clamped to the cap
+    assert key_to_action("up", cap_mps, bindings) == up
+    below = key_to_action("w", 0.5, bindings)
+    assert below is not None and below.value == pytest.approx(min(0.52, cap_mps))
+    assert bindings_from(ns).max_speed_mps == pytest.approx(0.22)  # no scenario: the TB3's
 
 
 def test_split_keys() -> None:
@@ -234,7 +254,33 @@ def wait_for(
             step()
 
 
-def test_script_loop_follows_ticks_and_stops_on_close(tmp_path: Path) -> None:
+STATUS_EPOCH = 7
+
+
+def status(k: int, *, seq: int | None = None, epoch: int = STATUS_EPOCH) -> bytes:
+    """The coordinator's status at frame ``k`` (the real one comes at 10 Hz; any pace works)."""
+    return CoordinatorStatus(
+        seq=k if seq is None else seq,
+        stamp_ns=k * DT_NS,
+        epoch=epoch,
+        frame_source="mocap_sim",
+        frame_epoch=1,
+        frame=k,
+        origin_ns=0,
+        frames=k + 1,
+        late_frames=0,
+        compute_p50_ms=0.1,
+        compute_p99_ms=0.2,
+        clock_lag_ms=0.0,
+        order=("tb3_0",),
+        v_cmd_mps=0.18,
+        v_line_mps=0.18,
+        estop=False,
+        stopped=False,
+    ).encode()
+
+
+def test_script_loop_follows_the_coordinator_clock_and_stops_on_close(tmp_path: Path) -> None:
     steps = [
         TeleopStep(t_s=0.2, kind="speed", value=0.1),
         TeleopStep(t_s=1.0, kind="turn", value=0.3),
@@ -257,16 +303,17 @@ def test_script_loop_follows_ticks_and_stops_on_close(tmp_path: Path) -> None:
         )
         loop.start()
         try:
-            tick_pub = bus.declare_publisher(keys.tick(fleet))
-            wait_for(lambda: tick_pub.matching_status.matching)
+            status_pub = bus.declare_publisher(keys.coordinator_status(fleet))
+            wait_for(lambda: status_pub.matching_status.matching)
             for k in range(round(1.2 * 120)):
                 stamp = k * DT_NS
-                tick_pub.put(Tick(seq=k, stamp_ns=stamp, tick=k, dt_ns=DT_NS).encode())
+                status_pub.put(status(k))
                 wait_for(lambda s=stamp: loop.now_ns() == s, step=lambda: loop.step(0.01))
+                assert loop.status is not None and loop.status.frame == k
                 expected = sum(p.publish_ns <= stamp for p in plan)
                 # (the first command waits in the loop until its publisher matches our subscriber)
                 wait_for(lambda n=expected: len(got) >= n, step=lambda: loop.step(0.01))
-                assert len(got) == expected, f"tick {k}: {len(got)} sent, {expected} due"
+                assert len(got) == expected, f"frame {k}: {len(got)} sent, {expected} due"
         finally:
             loop.close()
         wait_for(lambda: len(got) == 4)
@@ -285,37 +332,76 @@ def test_script_loop_follows_ticks_and_stops_on_close(tmp_path: Path) -> None:
     assert sum(text.startswith("sent ") for text in events) == 4
 
 
-def test_replayed_and_garbage_ticks_do_not_move_the_clock(tmp_path: Path) -> None:
-    """Teleop stamps keyboard commands with the latest tick: replays must not turn it back."""
+def test_replayed_far_ahead_and_garbage_statuses_do_not_move_the_clock(tmp_path: Path) -> None:
+    """Teleop stamps keyboard commands and releases script steps on the coordinator's clock:
+    replays must not turn it back, and a forged status far ahead must not release the whole
+    script at once (the issue's "teleop sent its whole remaining script")."""
+    steps = [TeleopStep(t_s=5.0, kind="speed", value=0.1)]
     port = free_ports(1)[0]
     fleet = f"t{port}"
     with (
         open_session(BusConfig(listen=(endpoint(port),))) as bus,
         open_session(BusConfig(connect=(endpoint(port),))) as teleop_session,
     ):
+        got, sub = collect(bus, fleet)
         telemetry = Telemetry(run_id="test", process="teleop", rrd_path=None)
         loop = TeleopLoop(
             session=teleop_session, fleet=fleet, telemetry=telemetry,
-            source=ScriptSource(ScriptPlayer([])),
+            source=ScriptSource(ScriptPlayer(steps)),
         )  # fmt: skip
         loop.start()
         try:
-            pub = bus.declare_publisher(keys.tick(fleet))
+            pub = bus.declare_publisher(keys.coordinator_status(fleet))
             wait_for(lambda: pub.matching_status.matching)
-
-            def tick(k: int) -> bytes:
-                return Tick(seq=k, stamp_ns=k * DT_NS, tick=k, dt_ns=DT_NS).encode()
-
-            pub.put(tick(50))
+            pub.put(status(50))
             wait_for(lambda: loop.now_ns() == 50 * DT_NS, step=lambda: loop.step(0.01))
-            for payload in (tick(12), tick(50), b"\x93junk", tick(49)):
+            far = 10**7
+            for payload in (
+                status(12),
+                status(50),
+                b"\x93junk",
+                status(49),
+                status(far),  # seq and stamp 10^7 ahead
+                status(51, seq=far),  # seq alone
+                status(far, seq=51),  # stamp alone
+                status(52, epoch=STATUS_EPOCH + 1),  # another coordinator, while this one lives
+            ):
                 pub.put(payload)
-            pub.put(tick(51))
+            pub.put(status(51))
             wait_for(lambda: loop.now_ns() == 51 * DT_NS, step=lambda: loop.step(0.01))
-            assert loop.problems.counts == {"old_tick": 3, "decode": 1}
+            for _ in range(20):
+                loop.step(0.01)
+            assert loop.now_ns() == 51 * DT_NS
+            assert loop.problems.counts == {
+                "status_old": 3,
+                "status_ahead": 3,
+                "status_other_epoch": 1,
+                "decode": 1,
+            }
+            assert got == []  # the step due at 5 s is not released by a forged clock
         finally:
             loop.close()
             telemetry.close()
+        wait_for(lambda: len(got) == 1)
+        sub.undeclare()
+    assert (got[0].kind, got[0].stamp_ns) == (TeleopKind.STOP, 51 * DT_NS)
+
+
+def test_a_forged_seq_far_ahead_does_not_silence_a_quiet_operator() -> None:
+    """The coordinator's side of teleop: per source, seq may rise by at most MAX_SEQ_AHEAD, so one
+    forged command with a huge seq "cannot block a source's later commands"."""
+    intake = TeleopIntake()
+    source = "keyboard-0123abcd"
+
+    def speed(seq: int, value: float) -> TeleopCommand:
+        return TeleopCommand(seq=seq, stamp_ns=0, kind=TeleopKind.SPEED, value=value, source=source)
+
+    assert intake.offer(speed(0, 0.1), now_ns=0, now_s=0.0) is None
+    assert intake.offer(speed(1, 0.12), now_ns=0, now_s=0.1) is None
+    # The operator thinks for five seconds; meanwhile a forgery in its name, far ahead:
+    assert intake.offer(speed(1 + 10 * MAX_SEQ_AHEAD, 0.0), now_ns=0, now_s=5.0) == AHEAD
+    assert intake.offer(speed(2, 0.14), now_ns=0, now_s=5.1) is None
+    assert [c.value for c in intake.due(0)] == [0.1, 0.12, 0.14]
 
 
 def test_keyboard_process_restores_the_terminal_on_sigterm(tmp_path: Path) -> None:

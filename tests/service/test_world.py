@@ -1,4 +1,5 @@
-"""The mocap simulator's PyBullet world, TurtleBot3 model and base firmware (headless, DIRECT)."""
+"""The simulated world (services/simulation): PyBullet world, TurtleBot3 model, base firmware, and the
+Plant that mocap_sim and the in-process fleet both step (headless, DIRECT)."""
 
 from __future__ import annotations
 
@@ -10,7 +11,11 @@ import numpy as np
 import pybullet as p
 import pytest
 
+from conga.messages import Odometry, checked
+from conga.scenario import parse
 from services.simulation.firmware import TB3_TICKS_PER_REV, DiffDriveFirmware, FirmwareError, Twist
+from services.simulation.plant import Plant
+from services.simulation.robots import spawn_poses
 from services.simulation.turtlebot3 import TurtleBot3, TurtleBot3Error, TurtleBot3Spec
 from services.simulation.world import World, WorldError
 
@@ -405,3 +410,75 @@ def test_firmware_encoder_quantisation_bounds_the_error() -> None:
     assert (state.x_m, state.v_mps) == (0.0, 0.0)
     state = fw.update_odometry(100.3 * tick, 100.3 * tick, 0.02)
     assert state.x_m == pytest.approx(100 * tick * 0.033, rel=1e-12)
+
+
+def test_a_firmware_reading_is_the_odometry_message_its_base_publishes() -> None:
+    fw = DiffDriveFirmware()
+    fw.reset_odometry(x_m=1.0, y_m=-2.0, theta_rad=0.5)
+    fw.update_odometry(0.0, 0.0, 0.0)
+    state = fw.update_odometry(1.0, 1.2, 0.1)
+    msg = checked(state.message("tb3_0", seq=4, stamp_ns=100_000_000, epoch=9))
+    assert msg == Odometry(
+        seq=4,
+        stamp_ns=100_000_000,
+        robot_id="tb3_0",
+        epoch=9,
+        x_m=state.x_m,
+        y_m=state.y_m,
+        theta_rad=state.theta_rad,
+        v_mps=state.v_mps,
+        omega_radps=state.omega_radps,
+    )
+    assert Odometry.decode(msg.encode()) == msg
+
+
+def test_the_plant_steps_every_base_and_publishes_each_ones_odometry() -> None:
+    """Two TurtleBot3s at 50 Hz over 200 Hz physics: r0 is commanded 0.2 m/s for 2 s with a
+    0.5 s stall in the middle, r1 never; odometry per base and tick; the dead-man reported once."""
+    scenario = parse(
+        {
+            "fleet": {"spacing_m": 1.0, "speed_mps": 0.18},
+            "robots": [{"id": "r0"}, {"id": "r1"}],
+            "mocap": {"rate_hz": 50.0},
+            "run": {"physics_hz": 200.0},
+        }
+    )
+    dt_ns = 20_000_000
+    plant = Plant(scenario, dt_ns=dt_ns, settle_s=0.2, gui=False, epoch=7)
+    try:
+        assert plant.robot_ids == ("r0", "r1")
+        spawn = spawn_poses(scenario)
+        for rid, pose in plant.truths().items():
+            assert pose == pytest.approx(spawn[rid], abs=2e-3)
+            assert plant.truth(rid) == pose
+        odometry: list[Odometry] = []
+        timed_out: dict[int, list[str]] = {}
+        x_r0: list[float] = []
+        for k in range(150):
+            if k == 50:
+                plant.stall("r0", until_s=1.5)
+            x_r0.append(plant.truth("r0").x_m)
+            odometry += [checked(o) for o in plant.odometry(k)]
+            commands = {"r0": (0.2, 0.0)} if k < 100 else {}
+            if out := plant.advance(k, commands):
+                timed_out[k] = out
+        assert not plant.new_falls()  # wheeled bases never fall
+        end = plant.truths()
+    finally:
+        plant.close()
+    for rid in ("r0", "r1"):
+        mine = [o for o in odometry if o.robot_id == rid]
+        assert [(o.seq, o.stamp_ns, o.epoch) for o in mine] == [
+            (k, k * dt_ns, 7) for k in range(150)
+        ]
+        assert (mine[0].x_m, mine[0].y_m) == pytest.approx(spawn[rid][:2], abs=2e-3)
+    # 1 s at 0.2 m/s less the wheels' spin-up; the stall holds the wheels (they coast to a stop
+    # in a few mm); then 0.5 s more and, after the last command (tick 99), the firmware keeps it
+    # for its 0.5 s dead-man.
+    assert x_r0[50] - x_r0[0] == pytest.approx(0.194, abs=0.006)
+    assert 0.0 <= x_r0[75] - x_r0[50] < 0.01
+    assert end["r0"].x_m - x_r0[0] == pytest.approx(0.4, abs=0.01)
+    assert timed_out == {125: ["r0"]}
+    assert math.hypot(end["r1"].x_m - spawn["r1"].x_m, end["r1"].y_m - spawn["r1"].y_m) < 2e-3
+    r0 = [o for o in odometry if o.robot_id == "r0"]
+    assert r0[-1].x_m - r0[0].x_m == pytest.approx(end["r0"].x_m - x_r0[0], abs=0.01)

@@ -29,7 +29,7 @@ WIDE = Limits(u_max_mps=100.0, omega_max_radps=100.0)
 def test_table_ii_gains() -> None:
     assert TURTLEBOT3.gains == Gains(lambda1=4.5, lambda2=7.5, lambda3=2.5)
     assert LAIKAGO.gains == Gains(lambda1=4.5, lambda2=1.5, lambda3=2.5)
-    assert MIXED_GAINS == Gains(lambda1=5.0, lambda2=1.0, lambda3=1.5)
+    assert Gains(lambda1=5.0, lambda2=1.0, lambda3=1.5) == MIXED_GAINS
 
 
 def test_kind_registry_defaults() -> None:

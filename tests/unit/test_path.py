@@ -556,3 +556,26 @@ def test_segment_dict_fields() -> None:
     }
     seg = Segment.from_dict(d)
     assert seg.length_m == d["length_m"] and seg.s1_m == d["s0_m"] + d["length_m"]
+
+
+def test_a_point_far_off_the_path_is_projected_on_the_windows_nearest_not_newtons_local_one() -> (
+    None
+):
+    """Newton from the guess finds the nearest point near the guess; for a point more than
+    10 cm off the path that may not be the window's nearest (a robot standing aside of a bend):
+    the result is the grid's, as without the shortcut."""
+    # a hairpin: out along y=0, round a 0.3 m bend, back along y=0.6
+    pts = [[0.0, 0.0], [1.0, 0.0], [1.3, 0.3], [1.0, 0.6], [0.0, 0.6]]
+    path = Path.from_waypoints(pts)
+    q = [0.9, 0.35]  # between the branches, a bit nearer the returning one
+    window = path.length_m  # the whole path
+    s_guess = path.project([0.9, 0.0])  # last seen on the outward branch
+    got = path.project(q, s_guess_m=s_guess, window_m=window)
+    grid = path.project(q)  # the global nearest
+    assert got == pytest.approx(grid, abs=1e-9)
+    assert path.position(got)[1] > 0.3  # on the returning branch
+    # close to the path, Newton's answer is the grid's too
+    near = path.position(s_guess + 0.05) + np.array([0.0, 0.02])
+    assert path.project(near, s_guess_m=s_guess, window_m=0.5) == pytest.approx(
+        path.project(near), abs=1e-9
+    )

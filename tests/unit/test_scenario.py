@@ -5,7 +5,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conga.control import GAINS
+from conga.kinds import LAIKAGO, MIXED_GAINS, TURTLEBOT3, default_gains
 from conga.scenario import ScenarioError, initial_path, load, parse
 
 SCENARIOS = sorted((Path(__file__).parents[2] / "deploy" / "scenarios").glob("*.toml"))
@@ -29,14 +29,29 @@ def test_shipped_scenarios_load(path: Path) -> None:
 def test_defaults_and_gains_per_kind() -> None:
     s = parse(minimal())
     assert s.robot_ids == ("a", "b")
-    assert s.robots[0].gains == GAINS["turtlebot3"] and s.robots[0].law == "paper"
+    assert s.robots[0].gains == TURTLEBOT3.gains and s.robots[0].law == "paper"
+    assert s.robots[0].gains == default_gains("turtlebot3", ["turtlebot3", "turtlebot3"])
     assert s.mocap.profile == "optical" and s.mocap.rate_hz == 120.0
     assert s.run.clock == "lockstep"
     assert s.fleet.close_rate_mps == 0.08 and s.fleet.clearance_m == 0.5
     mixed = parse(minimal(robots=[{"id": "a"}, {"id": "b", "kind": "laikago"}]))
-    assert all(r.gains == GAINS["mixed"] for r in mixed.robots)
+    assert all(r.gains == MIXED_GAINS for r in mixed.robots)
+    quadrupeds = parse(
+        minimal(robots=[{"id": "a", "kind": "laikago"}, {"id": "b", "kind": "laikago"}])
+    )
+    assert all(r.gains == LAIKAGO.gains for r in quadrupeds.robots)
     own = parse(minimal(robots=[{"id": "a", "gains": [1.0, 2.0, 3.0]}]))
     assert (own.robots[0].gains.lambda1, own.robots[0].gains.lambda3) == (1.0, 3.0)
+
+
+def test_site_bounds_default_and_given() -> None:
+    assert parse(minimal()).site.bounds_m == (-100.0, -100.0, 100.0, 100.0)
+    assert parse(minimal(site={})).site.bounds_m == (-100.0, -100.0, 100.0, 100.0)
+    s = parse(minimal(site={"bounds_m": [-5, -2.5, 30, 12.0]}))
+    assert s.site.bounds_m == (-5.0, -2.5, 30.0, 12.0)
+    assert all(type(v) is float for v in s.site.bounds_m)
+    far = parse(minimal(site={"bounds_m": [1000.0, 2000.0, 1000.5, 2000.5]}))
+    assert far.site.bounds_m == (1000.0, 2000.0, 1000.5, 2000.5)
 
 
 def test_uwb_profile_defaults() -> None:
@@ -52,6 +67,23 @@ def test_teleop_script_parsed_and_sorted() -> None:
     assert [(t.t_s, t.kind, t.value) for t in s.teleop] == [
         (2.0, "turn", 0.3), (5.0, "speed", 0.1), (9.0, "stop", 0.0)
     ]  # fmt: skip
+
+
+SITE_BAD_BOUNDS: list[object] = [
+    [0.0, 0.0, 1.0],  # too few
+    [0.0, 0.0, 1.0, 1.0, 2.0],  # too many
+    "0 0 1 1",  # not a list
+    {"x_min": 0},
+    [0.0, 0.0, "1", 1.0],  # not a number
+    [0.0, True, 1.0, 1.0],  # a bool is not a number
+    [0.0, 0.0, float("nan"), 1.0],
+    [0.0, 0.0, float("inf"), 1.0],
+    [-float("inf"), 0.0, 1.0, 1.0],
+    [1.0, 0.0, 1.0, 1.0],  # x_min == x_max
+    [2.0, 0.0, 1.0, 1.0],  # x_min > x_max
+    [0.0, 1.0, 1.0, 1.0],  # y_min == y_max
+    [0.0, 3.0, 1.0, -3.0],  # y_min > y_max
+]
 
 
 @pytest.mark.parametrize(
@@ -92,6 +124,12 @@ def test_teleop_script_parsed_and_sorted() -> None:
         (minimal(extra=1), "top level: unknown key 'extra'"),
         (minimal(fleet={"spacing_m": True, "speed_mps": 0.1}), "finite number"),
         (minimal(fleet={"spacing_m": float("nan"), "speed_mps": 0.1}), "finite number"),
+        (minimal(site={"bound_m": [0, 0, 1, 1]}), r"\[site\]: unknown key 'bound_m'"),
+        (minimal(site=[0, 0, 1, 1]), r"\[site\]: must be a table"),
+        *(
+            (minimal(site={"bounds_m": bad}), r"\[site\] bounds_m: must be \[x_min, y_min, x_max")
+            for bad in SITE_BAD_BOUNDS
+        ),
     ],
 )
 def test_bad_values_rejected_naming_the_key(data: dict[str, object], message: str) -> None:

@@ -12,8 +12,10 @@ from typing import Protocol
 
 import zenoh
 
+from conga import ros2
 from conga.control import Command, Limits
 from conga.messages import Odometry, Status
+from services.common.inbox import Inbox
 from services.common.mailbox import RateLimitedLog
 
 
@@ -49,19 +51,41 @@ class Driver(Protocol):
 
 
 @dataclass(frozen=True, kw_only=True)
+class Ros2Settings:
+    """How a ROS 2 robot is reached: the wire (distro, transport, domain), its namespace and,
+    optionally, its own Zenoh router."""
+
+    wire: ros2.Wire
+    namespace: str
+    endpoint: str | None = None
+
+
+@dataclass(frozen=True, kw_only=True)
 class DriverSettings:
     fleet: str
     robot_id: str
     limits: Limits
+    ros2: Ros2Settings | None = None
 
 
-DriverFactory = Callable[[zenoh.Session, DriverSettings, RateLimitedLog], Driver]
+DriverFactory = Callable[[zenoh.Session, DriverSettings, RateLimitedLog, Inbox], Driver]
+"""(session, settings, problems, the agent's inbox: odometry is received on the agent's loop)."""
 
 
-def _sim(session: zenoh.Session, settings: DriverSettings, problems: RateLimitedLog) -> Driver:
+def _sim(
+    session: zenoh.Session, settings: DriverSettings, problems: RateLimitedLog, inbox: Inbox
+) -> Driver:
     from services.robot_agent.drivers.sim import SimDriver
 
-    return SimDriver(session, settings, problems)
+    return SimDriver(session, settings, problems, inbox=inbox)
 
 
-DRIVERS: dict[str, DriverFactory] = {"sim": _sim}
+def _ros2(
+    session: zenoh.Session, settings: DriverSettings, problems: RateLimitedLog, inbox: Inbox
+) -> Driver:
+    from services.robot_agent.drivers.ros2 import Ros2Driver
+
+    return Ros2Driver(session, settings, problems, inbox=inbox)
+
+
+DRIVERS: dict[str, DriverFactory] = {"sim": _sim, "ros2": _ros2}

@@ -16,6 +16,7 @@ from conga import keys
 from conga.control import Command, saturate
 from conga.freshness import MESSAGES, StreamOrder, Verdict
 from conga.messages import Odometry, Status, VelocityCommand
+from services.common.inbox import Inbox
 from services.common.mailbox import RateLimitedLog
 from services.common.receive import SMALL_MESSAGE_BYTES, decoding_callback, in_link_order
 from services.robot_agent.drivers import CommandTag, DriverSettings
@@ -27,8 +28,14 @@ class SimDriver:
     name = "sim"
 
     def __init__(
-        self, session: zenoh.Session, settings: DriverSettings, problems: RateLimitedLog
+        self,
+        session: zenoh.Session,
+        settings: DriverSettings,
+        problems: RateLimitedLog,
+        *,
+        inbox: Inbox | None = None,
     ) -> None:
+        """``inbox``: odometry is decoded on the loop that pumps it (else on zenoh's thread)."""
         self._settings = settings
         self._problems = problems
         self._lock = threading.Lock()
@@ -38,13 +45,14 @@ class SimDriver:
         self._epoch = time.time_ns()
         fleet, rid = settings.fleet, settings.robot_id
         self._pub = session.declare_publisher(keys.command(fleet, rid), express=True)
-        self._sub = session.declare_subscriber(
-            keys.odom(fleet, rid),
-            in_link_order(
-                decoding_callback(
-                    Odometry, self._on_odom, problems, max_bytes=SMALL_MESSAGE_BYTES, robot_key=True
-                )
-            ),
+        on_odom = decoding_callback(
+            Odometry, self._on_odom, problems, max_bytes=SMALL_MESSAGE_BYTES, robot_key=True
+        )
+        key = keys.odom(fleet, rid)
+        self._sub = (
+            inbox.subscribe(session, key, on_odom)
+            if inbox is not None
+            else session.declare_subscriber(key, in_link_order(on_odom))
         )
         self._closed = False
 

@@ -22,6 +22,7 @@ from conga.agent.config import AgentConfig
 from conga.agent.estop import EstopLatch
 from conga.control import ZERO, Command, LawOutput, RefState, get_law, select_frame
 from conga.geometry import Pose2D
+from conga.kinematics import unicycle_step
 from conga.messages import BodyPose, RobotRef, Status, TeleopCommand
 from conga.pose_filter import XYT, PoseEstimate, PoseTracker
 
@@ -127,15 +128,11 @@ class AgentCore:
             return ZERO, Status.STALE_POSE, None
         if not ref_ok or reference is None:
             return ZERO, Status.STALE_REFERENCE, None
+        ref = _brought_forward(reference, est.stamp_ns - (reference_stamp_ns or est.stamp_ns),
+                               self.cfg.stale_ns)  # fmt: skip
         out = self._law(
             Pose2D(x_m=est.x_m, y_m=est.y_m, theta_rad=est.theta_rad),
-            RefState(
-                x_m=reference.x_m,
-                y_m=reference.y_m,
-                theta_rad=reference.theta_rad,
-                u_mps=reference.u_mps,
-                omega_radps=reference.omega_radps,
-            ),
+            ref,
             self.cfg.gains,
             self.cfg.limits,
             frame_rad=frame,
@@ -186,3 +183,31 @@ class AgentCore:
             switch_rad=self.cfg.frame_switch_rad,
         )
         return self._frame_rad
+
+
+def _brought_forward(reference: RobotRef, dt_ns: int, max_ns: int) -> RefState:
+    """The reference at the estimate's instant: the virtual unicycle driven on along its (u*, w*)
+    for the time the estimate is ahead of the frame the reference was computed from (the
+    localisation's latency: the estimate is brought forward by odometry, so must the reference)."""
+    ref = RefState(
+        x_m=reference.x_m,
+        y_m=reference.y_m,
+        theta_rad=reference.theta_rad,
+        u_mps=reference.u_mps,
+        omega_radps=reference.omega_radps,
+    )
+    if dt_ns <= 0:
+        return ref
+    dt_s = min(dt_ns, max_ns) * 1e-9
+    moved = unicycle_step(
+        Pose2D(ref.x_m, ref.y_m, ref.theta_rad),
+        Command(u_mps=ref.u_mps, omega_radps=ref.omega_radps),
+        dt_s,
+    )
+    return RefState(
+        x_m=moved.x_m,
+        y_m=moved.y_m,
+        theta_rad=moved.theta_rad,
+        u_mps=ref.u_mps,
+        omega_radps=ref.omega_radps,
+    )

@@ -25,6 +25,8 @@ import logging
 from collections.abc import Mapping
 from dataclasses import dataclass
 
+import msgspec
+
 from conga import events
 from conga.coordinator import membership as mb
 from conga.coordinator import outbox
@@ -66,6 +68,7 @@ _START = "start"
 _RESTORED = "restored"
 _MIN_DT_S = 1e-6  # a frame stamped like the last one still yields references (lockstep waits)
 _MAX_DT_S = 0.25  # after a gap in the frames the line does not leap
+_MIN_STEP_S = 0.01  # a restarted frame source's clock is carried on one such step after the old
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -168,7 +171,7 @@ class CoordinatorCore(RosterSteps, RouteSteps):
     @property
     def now_ns(self) -> int:
         """The frame clock: the newest frame's stamp (0 before the first)."""
-        return self._now_ns
+        return self._raw_now_ns
 
     @property
     def origin_ns(self) -> int | None:
@@ -201,6 +204,8 @@ class CoordinatorCore(RosterSteps, RouteSteps):
         if odom.robot_id not in self._known:
             self._drop("unknown_robot")
             return False
+        if self._clock_offset_ns:  # the bases' clock is the frames' (one clock per site)
+            odom = msgspec.structs.replace(odom, stamp_ns=odom.stamp_ns + self._clock_offset_ns)
         self._meas.add_odometry(odom)
         return True
 
@@ -208,24 +213,26 @@ class CoordinatorCore(RosterSteps, RouteSteps):
         """Queue a command (applied at the first frame stamped at or after its ``stamp_ns``);
         None, or why it was dropped (and counted): see :mod:`.teleop`. ``now_s`` is the caller's
         wall clock (replay rules of long-silent sources)."""
-        why = self._teleop.offer(cmd, now_ns=self._now_ns, now_s=now_s)
+        why = self._teleop.offer(cmd, now_ns=self._raw_now_ns, now_s=now_s)
         if why is not None:
             self._drop(why)
         return why
 
     def on_frame(self, frame: Frame) -> FrameOutput:
         """Compute this frame's references (the caller has checked the frame's order)."""
+        stamp_ns = self._fleet_clock(frame)
         last = self._last_stamp_ns
-        dt_s = _MIN_DT_S if last is None else (frame.stamp_ns - last) / NS_PER_S
+        dt_s = _MIN_DT_S if last is None else (stamp_ns - last) / NS_PER_S
         dt_s = min(_MAX_DT_S, max(_MIN_DT_S, dt_s))
-        self._last_stamp_ns = frame.stamp_ns
-        self._now_ns = max(self._now_ns, frame.stamp_ns)
+        self._last_stamp_ns = stamp_ns
+        self._now_ns = max(self._now_ns, stamp_ns)
+        self._raw_now_ns = frame.stamp_ns
         if self._first_stamp_ns is None:
             self._first_stamp_ns = frame.stamp_ns
         self._frame = frame
-        self._take_poses(frame)
+        self._take_poses(frame, stamp_ns)
         path_before = self._path
-        for cmd in self._teleop.due(self._now_ns):
+        for cmd in self._teleop.due(frame.stamp_ns):
             self._apply(cmd)
         self._meas.filter()
         self._project()
@@ -265,7 +272,24 @@ class CoordinatorCore(RosterSteps, RouteSteps):
             v_line_mps=self.v_line_mps,
         )
 
-    def _take_poses(self, frame: Frame) -> None:
+    def _fleet_clock(self, frame: Frame) -> int:
+        """The frame's stamp on the core's own clock, which never runs backwards: a frame source
+        that restarts on a clock of its own that started again (a restarted simulator counts from
+        0) is carried on from where the old one stopped, so poses, timeouts and watchdogs keep
+        comparing like with like. A source on one continuous clock (a mocap host) needs none."""
+        stream = (frame.source, frame.epoch)
+        last = self._last_stamp_ns
+        if (
+            self._stream is not None
+            and stream != self._stream
+            and last is not None
+            and frame.stamp_ns + self._clock_offset_ns <= last
+        ):
+            self._clock_offset_ns = last + round(_MIN_STEP_S * NS_PER_S) - frame.stamp_ns
+        self._stream = stream
+        return frame.stamp_ns + self._clock_offset_ns
+
+    def _take_poses(self, frame: Frame, stamp_ns: int) -> None:
         bounds = self.cfg.bounds_m
         for body in frame.bodies:
             if body.robot_id not in self._known:
@@ -277,7 +301,7 @@ class CoordinatorCore(RosterSteps, RouteSteps):
             if not (bounds[0] <= body.x_m <= bounds[2] and bounds[1] <= body.y_m <= bounds[3]):
                 self._drop("out_of_bounds")
                 continue
-            seen = Seen(body.x_m, body.y_m, body.theta_rad, frame.stamp_ns)
+            seen = Seen(body.x_m, body.y_m, body.theta_rad, stamp_ns)
             if not self._meas.add_pose(body.robot_id, seen):
                 self._drop("old_pose")
 

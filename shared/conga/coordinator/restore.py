@@ -13,8 +13,9 @@ taken at all:
 * the line: the roster most agents hold (then the newest); it is used only if its spacing is the
   scenario's and its order names only robots of the scenario that answered; otherwise the order
   of the references. Its states give who was joining or waiting and whether estop was on;
-* V_cmd: the roster's commanded speed, if within the slowest robot's limit (else the scenario's);
-  0 on the leader's reference means the operator had stopped the line: it stays stopped;
+* V_cmd: the roster's commanded speed, if within the slowest robot's limit (without a usable
+  roster: the scenario's); 0 on the leader's reference means the operator had stopped the line:
+  it stays stopped;
 * the propagation state: each robot's last reference ``s`` and speed, if the speed is within its
   kind's limit. At the first frame (:meth:`~conga.coordinator.core.CoordinatorCore.on_frame`) a
   stored reference further than ``restore_tol_m`` from where the robot is measured is dropped
@@ -111,7 +112,9 @@ def from_snapshots(snapshots: Mapping[str, AgentSnapshot], cfg: CoordinatorConfi
         stopped = lead.u_mps < _STOPPED_MPS
         # The roster's V_cmd, not the leader's reference speed: that is lower while the line
         # waits for a gap to close, and taking it would keep the line slow for good.
-        speed = roster.speed_mps if roster is not None else None if stopped else lead.u_mps
+        # Without a roster that passed the checks: the scenario's speed (a stored reference speed
+        # may be a slowed line's), unless the operator had stopped the line.
+        speed = roster.speed_mps if roster is not None else None
     if speed is not None and speed > _line_limit(cfg):
         rejected.append(f"speed {speed:.3f} m/s above the line's limit {_line_limit(cfg):.3f}")
         speed = None

@@ -47,7 +47,10 @@ class CoreState:
         self._frame: Frame | None = None
         self._last_stamp_ns: int | None = None
         self._first_stamp_ns: int | None = None
-        self._now_ns = 0
+        self._now_ns = 0  # the core's own clock (frame stamps carried across source restarts)
+        self._raw_now_ns = 0  # the newest frame's own stamp
+        self._stream: tuple[str, int] | None = None  # the frames' (source, epoch)
+        self._clock_offset_ns = 0
         self._dropped: dict[str, int] = {}
         self._ref_seq = 0
         self._path_seq = 0

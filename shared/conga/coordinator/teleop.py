@@ -12,6 +12,7 @@ its seq or stamp, and applies at once if it is stamped far ahead: stopping is th
 
 from __future__ import annotations
 
+import math
 from collections import deque
 
 from conga.freshness import OrderConfig, SourceOrders, Verdict
@@ -38,6 +39,10 @@ class TeleopIntake:
                 max_ahead_ns=2
                 ** 62,  # stamps are due times, not a clock: only MAX_LEAD_NS bounds them
                 ahead_ns_per_s=0.0,
+                # A teleop process is a new source every time it starts: a source's stream is
+                # never replaced, however long it was silent (a forgery under its id after a
+                # pause must not take it over).
+                silence_s=math.inf,
                 resync=1,
                 start_max=MAX_SEQ_START,
             )

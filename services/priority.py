@@ -1,0 +1,199 @@
+"""Process priorities for a realtime run: the control processes get the CPU first.
+
+On a shared two-core computer the fleet's processes compete with everything else; a frame's
+command is late when the coordinator or an agent waits for a core. The launcher may therefore
+raise the priority of the control processes (``--priority``), where the OS permits it:
+
+* ``realtime``: ``SCHED_FIFO`` — they preempt every ordinary process as soon as a message wakes
+  them. Along the frame's path later stages rank higher (the agents above the coordinator above
+  mocap_sim / localisation), so an answer is never queued behind the next frame's physics. Linux
+  keeps 5 % of each second for ordinary processes (``kernel.sched_rt_runtime_us``) whatever they do.
+* ``nice``: nice -10 (the same order by weight, without preemption);
+* ``normal``: nothing;
+* ``auto`` (default): ``realtime`` if permitted (root or ``RLIMIT_RTPRIO``) and the kernel
+  throttles realtime tasks, else ``nice`` if permitted, else ``normal``.
+
+Lockstep runs are never raised (they are not real time, and would take the whole machine). Teleop
+and the launcher stay ordinary. A raised process that keeps a core busy (over 90 % for 2 s: a
+fault, or more work than the computer has) is put back to an ordinary one by the launcher
+(:class:`HogGuard`), so a realtime fleet can never take a computer over. Every thread of the process is changed (zenoh's and rerun's
+threads too), and threads it starts later inherit it. What was done is logged and written into
+``run.json``.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+PRIORITIES = ("auto", "realtime", "nice", "normal")
+FIFO_BASE = 10
+"""SCHED_FIFO priority of the first stage (localisation); each later stage one more."""
+NICE = -10
+_STAGES = {"mocap_sim": 0, "localisation": 0, "coordinator": 1, "robot_agent": 2}
+
+
+@dataclass(frozen=True, kw_only=True)
+class Applied:
+    """What was done to one process."""
+
+    process: str
+    policy: str  # "SCHED_FIFO", "nice", "normal"
+    value: int  # the FIFO priority or the nice value (0: normal)
+    error: str | None = None
+
+    def to_json(self) -> dict[str, object]:
+        out: dict[str, object] = {
+            "process": self.process,
+            "policy": self.policy,
+            "value": self.value,
+        }
+        if self.error is not None:
+            out["error"] = self.error
+        return out
+
+
+def stage(process: str) -> int | None:
+    """The process's stage along a frame's path (None: not a control process)."""
+    for prefix, rank in _STAGES.items():
+        if process == prefix or process.startswith(prefix + "_"):
+            return rank
+    return None
+
+
+def _fifo_permitted() -> bool:
+    if os.geteuid() == 0:
+        return True
+    soft, _ = _rtprio_limit()
+    return soft >= FIFO_BASE + max(_STAGES.values())
+
+
+def _rtprio_limit() -> tuple[int, int]:
+    import resource
+
+    soft, hard = resource.getrlimit(resource.RLIMIT_RTPRIO)
+    return int(soft), int(hard)
+
+
+def _nice_permitted() -> bool:
+    if os.geteuid() == 0:
+        return True
+    import resource
+
+    soft, _ = resource.getrlimit(resource.RLIMIT_NICE)  # 20 - soft is the lowest nice allowed
+    return 20 - int(soft) <= NICE
+
+
+def resolve(priority: str, clock: str) -> str:
+    """The policy a run will use: ``realtime``, ``nice`` or ``normal``."""
+    if priority not in PRIORITIES:
+        raise ValueError(f"priority must be one of {', '.join(PRIORITIES)}, got {priority!r}")
+    if clock != "realtime" or priority == "normal":
+        return "normal"
+    if priority == "auto":
+        if _fifo_permitted() and rt_share() is not None:  # never without the kernel's 5 % valve
+            return "realtime"
+        return "nice" if _nice_permitted() else "normal"
+    return priority
+
+
+def _threads(pid: int) -> list[int]:
+    try:
+        return [int(t) for t in os.listdir(f"/proc/{pid}/task")]
+    except OSError:
+        return [pid]
+
+
+def apply(pid: int, process: str, policy: str) -> Applied:
+    """Raise ``pid`` (every thread of it) per ``policy`` if it is a control process."""
+    rank = stage(process)
+    if rank is None or policy == "normal":
+        return Applied(process=process, policy="normal", value=0)
+    try:
+        if policy == "realtime":
+            value = FIFO_BASE + rank
+            param = os.sched_param(value)
+            for tid in _threads(pid):
+                os.sched_setscheduler(tid, os.SCHED_FIFO, param)
+            return Applied(process=process, policy="SCHED_FIFO", value=value)
+        for tid in _threads(pid):
+            os.setpriority(os.PRIO_PROCESS, tid, NICE)
+        return Applied(process=process, policy="nice", value=NICE)
+    except OSError as exc:  # not permitted after all, or the process is already gone
+        return Applied(process=process, policy="normal", value=0, error=str(exc))
+
+
+def rt_share() -> float | None:
+    """The share of each period the kernel grants SCHED_FIFO tasks (None: no limit or unknown)."""
+    try:
+        runtime = int(Path("/proc/sys/kernel/sched_rt_runtime_us").read_text())
+        period = int(Path("/proc/sys/kernel/sched_rt_period_us").read_text())
+    except (OSError, ValueError):
+        return None
+    return None if runtime < 0 or period <= 0 else runtime / period
+
+
+def restore(pid: int) -> None:
+    """Back to an ordinary process (SCHED_OTHER, nice 0), every thread; errors ignored."""
+    for tid in _threads(pid):
+        try:
+            os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
+            os.setpriority(os.PRIO_PROCESS, tid, 0)
+        except OSError:
+            continue
+
+
+_TICKS_PER_S = os.sysconf("SC_CLK_TCK")
+
+
+def _cpu_s(pid: int) -> float | None:
+    try:
+        with open(f"/proc/{pid}/stat", encoding="ascii") as f:
+            stat = f.read()
+    except OSError:
+        return None
+    fields = stat[stat.rindex(")") + 2 :].split()
+    return (int(fields[11]) + int(fields[12])) / _TICKS_PER_S
+
+
+@dataclass
+class _Watched:
+    process: str
+    since_s: float
+    cpu_s: float
+
+
+class HogGuard:
+    """Demotes a raised process whose CPU stays above ``limit`` of a core for ``window_s``."""
+
+    def __init__(self, *, limit: float = 0.9, window_s: float = 2.0) -> None:
+        self._limit = limit
+        self._window_s = window_s
+        self._watched: dict[int, _Watched] = {}
+        self.demoted: list[str] = []
+
+    def watch(self, pid: int, process: str, now_s: float) -> None:
+        cpu = _cpu_s(pid)
+        if cpu is not None:
+            self._watched[pid] = _Watched(process, now_s, cpu)
+
+    def check(self, now_s: float) -> list[str]:
+        """Demote what hogged over the last window; the processes demoted now."""
+        out = []
+        for pid, w in list(self._watched.items()):
+            if now_s - w.since_s < self._window_s:
+                continue
+            cpu = _cpu_s(pid)
+            if cpu is None:
+                del self._watched[pid]
+                continue
+            share = (cpu - w.cpu_s) / (now_s - w.since_s)
+            if share > self._limit:
+                restore(pid)
+                del self._watched[pid]
+                self.demoted.append(w.process)
+                out.append(f"{w.process} ({100 * share:.0f} % of a core)")
+            else:
+                self._watched[pid] = _Watched(w.process, now_s, cpu)
+        return out
