@@ -1,5 +1,5 @@
-"""The `conga` command: launch a run, report on it, run a zenoh router, simulate in-process, or
-benchmark."""
+"""The `conga` command: launch a run, report on it, run a zenoh router, deploy a site over hosts
+(`certs`, `deploy`), simulate in-process, or benchmark."""
 
 from __future__ import annotations
 
@@ -10,8 +10,6 @@ import sys
 import threading
 from collections.abc import Sequence
 from pathlib import Path
-
-from services import launch
 
 
 def _report(ns: argparse.Namespace) -> int:
@@ -27,16 +25,43 @@ def _report(ns: argparse.Namespace) -> int:
 
 
 def _router(ns: argparse.Namespace) -> int:
-    from services.common.zenoh_config import BusConfig, endpoint, open_session
+    """A zenoh router: its own config file (`conga deploy`'s router.json5), or loopback."""
+    import zenoh
 
-    cfg = BusConfig(mode="router", listen=(endpoint(ns.port),), config_file=ns.config)
+    from services.common.zenoh_config import BusConfig, BusError, endpoint, open_session
+
+    # A config file (what `conga deploy` writes) names its own listeners; --port / --listen
+    # override it only when given.
+    listen = tuple(ns.listen)
+    if not listen and (ns.config is None or ns.port is not None):
+        listen = (endpoint(ns.port or 7447),)
+    zenoh.init_log_from_env_or("warn")  # denials of the access control show with RUST_LOG
     stop = threading.Event()
     for s in (signal.SIGINT, signal.SIGTERM):
         signal.signal(s, lambda *_: stop.set())
-    with open_session(cfg):
-        print(f"zenoh router on {endpoint(ns.port)} (Ctrl-C to stop)")
+    try:
+        cfg = BusConfig(mode="router", listen=listen, config_file=ns.config)
+        session = open_session(cfg)
+    except BusError as exc:
+        print(f"error: the router did not start: {exc}", file=sys.stderr)
+        return 2
+    with session:
+        where = ", ".join(listen) if listen else f"the endpoints of {ns.config}"
+        print(f"zenoh router on {where} (Ctrl-C to stop)", flush=True)
         stop.wait()
     return 0
+
+
+def _certs(ns: argparse.Namespace) -> int:
+    from services.deploy import certs
+
+    return certs.main(ns)
+
+
+def _deploy(ns: argparse.Namespace) -> int:
+    from services.deploy import write
+
+    return write.main(ns)
 
 
 def _sim(ns: argparse.Namespace) -> int:
@@ -53,7 +78,30 @@ def _bench(ns: argparse.Namespace) -> int:
     return run(ns)
 
 
+def _router_arguments(ro: argparse.ArgumentParser) -> None:
+    ro.add_argument(
+        "--port", type=int, default=None, help="listen on tcp/127.0.0.1:PORT (default 7447)"
+    )
+    ro.add_argument(
+        "--listen",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="listen here instead (e.g. tcp/10.0.0.1:7447, this host's LAN address; never 0.0.0.0)",
+    )
+    ro.add_argument("--config", type=Path, default=None, help="router JSON5 config to start from")
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    args = list(sys.argv[1:] if argv is None else argv)
+    if args[:1] == ["router"]:
+        # A restarted router is back in a fraction of a second: none of the fleet's imports
+        # (rerun, scipy, matplotlib) for it.
+        ro = argparse.ArgumentParser(prog="conga router", description=_router.__doc__)
+        _router_arguments(ro)
+        return _router(ro.parse_args(args[1:]))
+    from services import launch
+
     p = argparse.ArgumentParser(prog="conga", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
     launch.add_arguments(
@@ -61,20 +109,28 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     rp = sub.add_parser("report", help="metrics.json and plots of a finished run")
     rp.add_argument("run_dir", type=Path)
-    ro = sub.add_parser("router", help="a zenoh router for multi-host fleets (loopback here)")
-    ro.add_argument("--port", type=int, default=7447)
-    ro.add_argument("--config", type=Path, default=None, help="router JSON5 config to start from")
+    _router_arguments(
+        sub.add_parser("router", help="a zenoh router for multi-host fleets (loopback here)")
+    )
+    from services.deploy.args import certs_arguments, deploy_arguments
+
+    certs_arguments(sub.add_parser("certs", help="a CA and one key/certificate per site role"))
+    deploy_arguments(
+        sub.add_parser("deploy", help="every host's Zenoh config, systemd units and README")
+    )
     si = sub.add_parser("sim", help="the scenario in one process (kinematic unicycles, no zenoh)")
     si.add_argument("scenario", type=Path)
     si.add_argument("--duration", type=float, default=None)
     from services.bench.runner import add_arguments as bench_arguments
 
     bench_arguments(sub.add_parser("bench", help="benchmarks: print tables, write results.json"))
-    ns = p.parse_args(argv)
+    ns = p.parse_args(args)
     handlers = {
         "launch": launch.main,
         "report": _report,
         "router": _router,
+        "certs": _certs,
+        "deploy": _deploy,
         "sim": _sim,
         "bench": _bench,
     }

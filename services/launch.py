@@ -200,12 +200,15 @@ class Launch:
                     session.declare_subscriber(keys.everything(self.fleet), self.census.on_sample)
                 self._session = session
                 self._telemetry = telemetry
+                if self._policy != "normal":
+                    self._hogs.start(fifo=self._policy == "realtime")
                 for child in list(self.children):
                     self.spawn(child)
                 self._started_s = time.monotonic()
                 crashed = self._wait()
                 self._stop_all()
         finally:
+            self._hogs.stop()
             for s, h in previous.items():
                 signal.signal(s, h)
             telemetry.close()
@@ -226,6 +229,7 @@ class Launch:
             "policy": self._policy,
             "processes": [a.to_json() for a in self._priorities],
             "demoted": list(self._hogs.demoted),
+            "guard": self._hogs.guard_policy,
         }
         (self.run_dir / "run.json").write_text(json.dumps(meta, indent=2))
         self._merge()
@@ -271,8 +275,6 @@ class Launch:
         while not self._stop_requested:
             self._tick_event.wait(0.02)
             self._tick_event.clear()
-            for hog in self._hogs.check(time.monotonic()):
-                log.warning("%s kept a core busy: back to an ordinary priority", hog)
             if self._sim_ns >= 0:
                 self._run_faults(schedule, self._sim_ns)
             if self.site_check is not None:

@@ -23,7 +23,10 @@ threads too), and threads it starts later inherit it. What was done is logged an
 
 from __future__ import annotations
 
+import logging
 import os
+import threading
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -32,6 +35,12 @@ FIFO_BASE = 10
 """SCHED_FIFO priority of the first stage (localisation); each later stage one more."""
 NICE = -10
 _STAGES = {"mocap_sim": 0, "localisation": 0, "coordinator": 1, "robot_agent": 2}
+GUARD_FIFO = FIFO_BASE + 10
+"""SCHED_FIFO priority of the launcher's hog guard thread: above every process it guards, or a
+spinning agent would starve the very thread meant to demote it."""
+GUARD_PERIOD_S = 0.25
+
+log = logging.getLogger("conga.priority")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -165,35 +174,79 @@ class _Watched:
 
 
 class HogGuard:
-    """Demotes a raised process whose CPU stays above ``limit`` of a core for ``window_s``."""
+    """Demotes a raised process whose CPU stays above ``limit`` of a core for ``window_s``.
+
+    :meth:`check` may be called from any loop; :meth:`start` runs it on a thread of its own which,
+    in a realtime run, ranks above every guarded process (:data:`GUARD_FIFO`).
+    """
 
     def __init__(self, *, limit: float = 0.9, window_s: float = 2.0) -> None:
         self._limit = limit
         self._window_s = window_s
         self._watched: dict[int, _Watched] = {}
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
         self.demoted: list[str] = []
+        self.guard_tid: int | None = None
+        self.guard_policy = "none"
+        """How the guard thread ran: ``SCHED_FIFO <n>``, ``normal`` (not permitted) or ``none``."""
 
     def watch(self, pid: int, process: str, now_s: float) -> None:
         cpu = _cpu_s(pid)
         if cpu is not None:
-            self._watched[pid] = _Watched(process, now_s, cpu)
+            with self._lock:
+                self._watched[pid] = _Watched(process, now_s, cpu)
 
     def check(self, now_s: float) -> list[str]:
         """Demote what hogged over the last window; the processes demoted now."""
         out = []
-        for pid, w in list(self._watched.items()):
-            if now_s - w.since_s < self._window_s:
-                continue
-            cpu = _cpu_s(pid)
-            if cpu is None:
-                del self._watched[pid]
-                continue
-            share = (cpu - w.cpu_s) / (now_s - w.since_s)
-            if share > self._limit:
-                restore(pid)
-                del self._watched[pid]
-                self.demoted.append(w.process)
-                out.append(f"{w.process} ({100 * share:.0f} % of a core)")
-            else:
-                self._watched[pid] = _Watched(w.process, now_s, cpu)
+        with self._lock:
+            for pid, w in list(self._watched.items()):
+                if now_s - w.since_s < self._window_s:
+                    continue
+                cpu = _cpu_s(pid)
+                if cpu is None:
+                    del self._watched[pid]
+                    continue
+                share = (cpu - w.cpu_s) / (now_s - w.since_s)
+                if share > self._limit:
+                    restore(pid)
+                    del self._watched[pid]
+                    self.demoted.append(w.process)
+                    out.append(f"{w.process} ({100 * share:.0f} % of a core)")
+                else:
+                    self._watched[pid] = _Watched(w.process, now_s, cpu)
         return out
+
+    def start(self, *, fifo: bool, period_s: float = GUARD_PERIOD_S) -> None:
+        """Check every ``period_s`` on a thread of its own (``fifo``: raised to GUARD_FIFO)."""
+        if self._thread is not None:
+            return
+        self._stop.clear()
+        ready = threading.Event()
+
+        def guard() -> None:
+            self.guard_tid = threading.get_native_id()
+            self.guard_policy = "normal"
+            if fifo:
+                try:  # tid 0: this thread only (Linux schedules threads, not processes)
+                    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(GUARD_FIFO))
+                    self.guard_policy = f"SCHED_FIFO {GUARD_FIFO}"
+                except OSError as exc:
+                    log.warning("hog guard not raised (%s): a spinning agent may starve it", exc)
+            ready.set()
+            while not self._stop.wait(period_s):
+                for hog in self.check(time.monotonic()):
+                    log.warning("%s kept a core busy: back to an ordinary priority", hog)
+
+        self._thread = threading.Thread(target=guard, name="conga-hog-guard", daemon=True)
+        self._thread.start()
+        ready.wait(5.0)
+
+    def stop(self) -> None:
+        if self._thread is None:
+            return
+        self._stop.set()
+        self._thread.join(5.0)
+        self._thread = None

@@ -21,6 +21,7 @@ import argparse
 import datetime as dt
 import json
 import logging
+import os
 import shutil
 import subprocess
 import sys
@@ -36,7 +37,7 @@ import zenoh
 
 from conga import keys
 from conga.scenario import ScenarioError, load
-from services import launch
+from services import launch, priority
 from services.bench.procstat import Sampler
 from services.common.zenoh_config import BusConfig, endpoint, free_ports, open_session
 
@@ -150,6 +151,9 @@ class BenchLaunch(launch.Launch):
             self._pids[launch.label(child)] = child.proc.pid
 
     def _start_observing(self) -> None:
+        # The observer ranks with the agents: raised control processes must not make it see a
+        # frame's references after that frame's commands (its times are the stage breakdown).
+        priority.apply(os.getpid(), "robot_agent", self._policy)
         (port,) = free_ports(1)
         cfg = BusConfig(listen=(endpoint(port),), connect=(endpoint(self.hub_port),))
         self._obs_session = open_session(cfg)

@@ -70,6 +70,7 @@ NO_INPUT_AGE_MS = 1e9
 """AgentStatus age reported for an input never received (the field must be finite)."""
 ROSTER_BYTES = 64 * 1024
 _MAX_WAIT_S = 0.05
+_JUST_AFTER_S = 1e-4  # the watchdog trips once its limit is exceeded, not reached
 FRAMES_LINGER_S = 3.0
 """Frames stay subscribed this long after the reason to want them went away (a subscription is
 a declaration every peer handles: not one per jittery frame)."""
@@ -420,17 +421,19 @@ class AgentService:
             target = self._target(held_f, self.inputs.references)
             if target is not None:  # a frame still to answer: its references are waited for
                 deadlines.append(target[1] + self._cfg.reference_wait_s)
-            deadlines.append(held_f.wall_s + self._cfg.watchdog_s)
+            deadlines.append(held_f.wall_s + self._cfg.watchdog_s + _JUST_AFTER_S)
         held_r = self.inputs.references
         if held_r is not None:
-            deadlines.append(held_r.wall_s + self._cfg.watchdog_s)
+            deadlines.append(held_r.wall_s + self._cfg.watchdog_s + _JUST_AFTER_S)
             if self._frames_sub is None:  # when the references would be late
                 deadlines.append(held_r.wall_s + self._late_after_s())
         if self._frames_sub is not None and math.isfinite(self._frames_until_s):
             deadlines.append(self._frames_until_s)
         if self._zero_sent_s is not None and self._watchdog is not None:
             deadlines.append(self._zero_sent_s + self._cfg.watchdog_repeat_s)
-        return min(deadlines)
+        # A deadline already past was acted on by the last react(): waking for it again would
+        # spin (the watchdog's limit stays behind us while inputs are gone).
+        return min(d for d in deadlines if d > now)
 
     # --- computing -------------------------------------------------------------------------------
 

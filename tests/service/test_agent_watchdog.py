@@ -940,3 +940,16 @@ def test_lockstep_the_first_frame_does_not_depend_on_arrival_order() -> None:
     reference = lockstep_run(None)
     for seed in (1, 2, 3, 4):
         assert lockstep_run(seed, first_frame_jitter=True) == reference
+
+
+def test_the_loop_sleeps_while_the_watchdog_holds(rigs: Any) -> None:
+    """Inputs gone, the watchdog holding: the next wake-up is the zero's repeat (or the loop's
+    longest wait), never now (the limits behind us would make the loop spin)."""
+    rig = rigs()
+    rig.run(range(61))
+    rig.advance(1.0)
+    assert rig.service.watchdog_stops == 1
+    for _ in range(20):
+        wait_s = rig.service._next_deadline_s() - rig.wall.now_s
+        assert 0.0 < wait_s <= rig.cfg.watchdog_repeat_s + 1e-9
+        rig.advance(0.01)

@@ -6,6 +6,7 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -109,6 +110,30 @@ def test_a_raised_process_that_hogs_a_core_is_put_back(child: object) -> None:
     assert guard.demoted == ["robot_agent_hog"]
     assert os.getpriority(os.PRIO_PROCESS, hog.pid) == 0
     assert os.getpriority(os.PRIO_PROCESS, idle.pid) == priority.NICE  # the idle one stays
+
+
+@pytest.mark.skipif(os.geteuid() != 0, reason="SCHED_FIFO needs root here")
+def test_the_guard_thread_ranks_above_what_it_guards_and_demotes_on_its_own(child: object) -> None:
+    hog = child(SPIN)  # type: ignore[operator]
+    guard = priority.HogGuard(limit=0.5, window_s=1.0)
+    priority.apply(hog.pid, "robot_agent_hog", "nice")
+    guard.watch(hog.pid, "robot_agent_hog", time.monotonic())
+    guard.start(fifo=True, period_s=0.1)
+    try:
+        assert guard.guard_policy == f"SCHED_FIFO {priority.GUARD_FIFO}"
+        assert priority.GUARD_FIFO > priority.FIFO_BASE + 2  # above the agents' rank
+        assert guard.guard_tid is not None and guard.guard_tid != threading.get_native_id()
+        assert os.sched_getscheduler(guard.guard_tid) == os.SCHED_FIFO
+        assert os.sched_getparam(guard.guard_tid).sched_priority == priority.GUARD_FIFO
+        assert os.sched_getscheduler(0) == os.SCHED_OTHER  # only the guard thread was raised
+        deadline = time.monotonic() + 20.0
+        while not guard.demoted:  # nobody calls check(): the thread does
+            assert time.monotonic() < deadline, "the guard thread never demoted the hog"
+            time.sleep(0.1)
+    finally:
+        guard.stop()
+    assert guard.demoted == ["robot_agent_hog"]
+    assert os.getpriority(os.PRIO_PROCESS, hog.pid) == 0
 
 
 _RECORDING_CHILD = """
