@@ -5,9 +5,13 @@ command is late when the coordinator or an agent waits for a core. The launcher 
 raise the priority of the control processes (``--priority``), where the OS permits it:
 
 * ``realtime``: ``SCHED_FIFO`` — they preempt every ordinary process as soon as a message wakes
-  them. Along the frame's path later stages rank higher (the agents above the coordinator above
-  mocap_sim / localisation), so an answer is never queued behind the next frame's physics. Linux
-  keeps 5 % of each second for ordinary processes (``kernel.sched_rt_runtime_us``) whatever they do.
+  them. The frame source (mocap_sim, which is also the robots' world here, or the localisation
+  bridge) ranks above the coordinator and the agents, and those two rank equal: an agent woken by
+  the references then waits for the coordinator to finish handing them to every peer instead of
+  preempting it mid fan-out (measured: with agents above the coordinator, 26.7 % of a 4-robot
+  line's commands missed their frame and the references reached the last peers after the first
+  commands; with this order 6.2 %, same machine, minutes apart). Linux keeps 5 % of each second
+  for ordinary processes (``kernel.sched_rt_runtime_us``) whatever they do.
 * ``nice``: nice -10 (the same order by weight, without preemption);
 * ``normal``: nothing;
 * ``auto`` (default): ``realtime`` if permitted (root or ``RLIMIT_RTPRIO``) and the kernel
@@ -32,9 +36,9 @@ from pathlib import Path
 
 PRIORITIES = ("auto", "realtime", "nice", "normal")
 FIFO_BASE = 10
-"""SCHED_FIFO priority of the first stage (localisation); each later stage one more."""
+"""SCHED_FIFO priority of stage 0; stage n runs at FIFO_BASE + n."""
 NICE = -10
-_STAGES = {"mocap_sim": 0, "localisation": 0, "coordinator": 1, "robot_agent": 2}
+_STAGES = {"mocap_sim": 2, "localisation": 2, "coordinator": 1, "robot_agent": 1}
 GUARD_FIFO = FIFO_BASE + 10
 """SCHED_FIFO priority of the launcher's hog guard thread: above every process it guards, or a
 spinning agent would starve the very thread meant to demote it."""

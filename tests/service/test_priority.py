@@ -56,10 +56,9 @@ def test_the_policy_follows_the_clock_and_the_request() -> None:
         priority.resolve("high", "realtime")
 
 
-def test_control_processes_rank_along_the_frames_path() -> None:
-    assert priority.stage("mocap_sim") == priority.stage("localisation") == 0
-    assert priority.stage("coordinator") == 1
-    assert priority.stage("robot_agent_tb3") == 2
+def test_the_frame_source_ranks_above_the_coordinator_and_agents_who_rank_equal() -> None:
+    assert priority.stage("mocap_sim") == priority.stage("localisation") == 2
+    assert priority.stage("coordinator") == priority.stage("robot_agent_tb3") == 1
     assert priority.stage("teleop") is None and priority.stage("launcher") is None
     assert priority.stage("robot_agentish") is None
 
@@ -69,10 +68,11 @@ def test_realtime_raises_every_thread_by_stage_and_restore_undoes_it(child: obje
     proc = child(IDLE)  # type: ignore[operator]
     wait_threads(proc.pid, 2)
     got = priority.apply(proc.pid, "robot_agent_tb0", "realtime")
-    assert (got.policy, got.value, got.error) == ("SCHED_FIFO", priority.FIFO_BASE + 2, None)
+    agent_fifo = priority.FIFO_BASE + 1
+    assert (got.policy, got.value, got.error) == ("SCHED_FIFO", agent_fifo, None)
     for tid in threads(proc.pid):
         assert os.sched_getscheduler(tid) == os.SCHED_FIFO
-        assert os.sched_getparam(tid).sched_priority == priority.FIFO_BASE + 2
+        assert os.sched_getparam(tid).sched_priority == agent_fifo
     priority.restore(proc.pid)
     for tid in threads(proc.pid):
         assert os.sched_getscheduler(tid) == os.SCHED_OTHER
@@ -121,7 +121,7 @@ def test_the_guard_thread_ranks_above_what_it_guards_and_demotes_on_its_own(chil
     guard.start(fifo=True, period_s=0.1)
     try:
         assert guard.guard_policy == f"SCHED_FIFO {priority.GUARD_FIFO}"
-        assert priority.GUARD_FIFO > priority.FIFO_BASE + 2  # above the agents' rank
+        assert priority.GUARD_FIFO > priority.FIFO_BASE + 2  # above every stage's rank
         assert guard.guard_tid is not None and guard.guard_tid != threading.get_native_id()
         assert os.sched_getscheduler(guard.guard_tid) == os.SCHED_FIFO
         assert os.sched_getparam(guard.guard_tid).sched_priority == priority.GUARD_FIFO
