@@ -1,4 +1,4 @@
-"""The `conga` command: launch a run, report on it, run a zenoh router, deploy a site over hosts
+"""The `conga` command: launch a run, report on it, replay it, run a zenoh router, deploy a site over hosts
 (`certs`, `deploy`), simulate in-process, or benchmark."""
 
 from __future__ import annotations
@@ -109,6 +109,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     rp = sub.add_parser("report", help="metrics.json and plots of a finished run")
     rp.add_argument("run_dir", type=Path)
+    from services import replay
+
+    replay.add_arguments(
+        sub.add_parser("replay", help="a run in the viewer, or its inputs through new controllers")
+    )
     _router_arguments(
         sub.add_parser("router", help="a zenoh router for multi-host fleets (loopback here)")
     )
@@ -128,6 +133,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     handlers = {
         "launch": launch.main,
         "report": _report,
+        "replay": replay.main,
         "router": _router,
         "certs": _certs,
         "deploy": _deploy,

@@ -23,6 +23,7 @@ from typing import Any
 
 import zenoh
 
+from conga import input_record as ir
 from conga import keys
 from conga.agent_state import AgentSnapshot
 from conga.coordinator import CoordinatorCore, FrameOutput
@@ -36,6 +37,7 @@ from conga.startup import path_from_poses
 from conga.tomlcheck import ScenarioError
 from services.common.agent_query import query_agents
 from services.common.inbox import Inbox
+from services.common.input_log import InputLog, path_for
 from services.common.mailbox import RateLimitedLog
 from services.common.receive import SMALL_MESSAGE_BYTES, decoding_callback
 from services.common.runner import ServiceArgs
@@ -64,8 +66,11 @@ class CoordinatorLoop:
         query: Query = query_agents,
         wall_clock_s: Callable[[], float] = time.monotonic,
         measured_start: Scenario | None = None,
+        input_log: InputLog | None = None,
     ) -> None:
         self.core = core
+        self._input_log = input_log
+        """Every call into the core, for ``conga replay --out`` (:mod:`conga.input_record`)."""
         self._measured_start = measured_start
         """A site without a simulator: the line starts where the robots are first measured
         (until then ``core`` is a placeholder and no references go out)."""
@@ -117,6 +122,9 @@ class CoordinatorLoop:
                 )
             )
         self._restore()
+        if self._input_log is not None:
+            how = "restored" if self.restored else "scenario"
+            self._input_log.add(ir.CoreStart(how=how, epoch=self.core.epoch))
         # BLOCK, not the default DROP: under CPU load a dropped reference stalls every agent (and
         # the lockstep clock with them) for their wait budget; a put that waits costs less.
         block = zenoh.CongestionControl.BLOCK
@@ -208,7 +216,10 @@ class CoordinatorLoop:
     def _on_teleop(self, cmd: TeleopCommand) -> None:
         if self._measured_start is not None:
             self._early_teleop.append(cmd)  # offered to the real core when it exists
-        why = self.core.on_teleop(cmd, now_s=self._wall_s())
+        now_s = self._wall_s()
+        if self._input_log is not None:
+            self._input_log.add(ir.CoordinatorTeleop(now_s=now_s, cmd=cmd))
+        why = self.core.on_teleop(cmd, now_s=now_s)
         if why is None:
             log.info("teleop %s %s queued for t=%.3f s", cmd.kind, cmd.value, cmd.stamp_ns * 1e-9)
         else:
@@ -217,6 +228,8 @@ class CoordinatorLoop:
             )
 
     def _on_odometry(self, msg: Odometry) -> None:
+        if self._input_log is not None:
+            self._input_log.add(ir.CoordinatorOdometry(odom=msg))
         if not self.core.on_odometry(msg):
             self._problems.warning("odometry", "dropped odometry of robot %r", msg.robot_id)
 
@@ -232,6 +245,8 @@ class CoordinatorLoop:
             self._tell_alive(robot, alive)
 
     def _tell_alive(self, robot: str, alive: bool) -> None:
+        if self._input_log is not None:
+            self._input_log.add(ir.CoordinatorAlive(robot_id=robot, alive=alive))
         if not self.core.on_alive(robot, alive):
             self._problems.warning("alive", "liveliness of unknown robot %r", robot)
 
@@ -263,6 +278,8 @@ class CoordinatorLoop:
             return
         started = time.perf_counter()
         out = self.core.on_frame(frame)
+        if self._input_log is not None:
+            self._input_log.add(ir.CoordinatorFrame(frame=frame, references=out.references))
         self._publish(out)
         self._status.frame_done(
             stamp_ns=frame.stamp_ns,
@@ -288,10 +305,15 @@ class CoordinatorLoop:
         old = self.core
         self.core = CoordinatorCore(old.cfg, path, s_lead, epoch=old.epoch)
         self._measured_start = None
+        now_s = self._wall_s()
+        if self._input_log is not None:
+            poses = {rid: (p.x_m, p.y_m, p.theta_rad) for rid, p in self._seen.items()}
+            self._input_log.add(ir.CoreStart(how="measured", epoch=old.epoch, now_s=now_s,
+                                             poses=poses, alive=dict(self._alive_now)))  # fmt: skip
         for rid, alive in self._alive_now.items():
             self.core.on_alive(rid, alive)
         for cmd in self._early_teleop:
-            self.core.on_teleop(cmd, now_s=self._wall_s())
+            self.core.on_teleop(cmd, now_s=now_s)
         self._early_teleop.clear()
         self._publish_path(self.core.path_message(), changed=True)
         log.info(
@@ -313,6 +335,8 @@ class CoordinatorLoop:
             if pub is not None:
                 pub.undeclare()
         self._references_pub = self._path_pub = self._roster_pub = self._status_pub = None
+        if self._input_log is not None:
+            self._input_log.close()
         log.info(
             "coordinator closed after %d frames; dropped %s",
             self._frames_done,
@@ -366,6 +390,14 @@ def build(args: ServiceArgs, session: zenoh.Session, telemetry: Telemetry) -> Co
     scenario = args.scenario
     core = CoordinatorCore.from_scenario(scenario, epoch=time.time_ns())
     measured = scenario if scenario.localisation.source != "sim" else None
+    header = ir.Header(
+        version=ir.FORMAT_VERSION, role="coordinator", process=args.process, clock=args.clock
+    )
     return CoordinatorLoop(
-        core=core, session=session, telemetry=telemetry, fleet=args.fleet, measured_start=measured
+        core=core,
+        session=session,
+        telemetry=telemetry,
+        fleet=args.fleet,
+        measured_start=measured,
+        input_log=InputLog(path_for(args.run_dir, args.process), header),
     )

@@ -3,15 +3,18 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 from collections.abc import Sequence
 
 import zenoh
 
+from conga import input_record as ir
 from conga import ros2
 from conga.control import LAWS
 from conga.scenario import Scenario, ScenarioError, load
 from services.common.inbox import Inbox
+from services.common.input_log import InputLog, path_for
 from services.common.mailbox import RateLimitedLog
 from services.common.runner import ServiceArgs, common_parser, run_service
 from services.robot_agent.config import AgentConfigError, ServiceConfig, from_scenario
@@ -86,6 +89,18 @@ def make_service(
     settings = driver_settings(args.scenario, cfg, args.fleet)
     inbox = inbox or Inbox()
     driver = DRIVERS[cfg.driver](session, settings, problems, inbox)
+    header = ir.Header(
+        version=ir.FORMAT_VERSION,
+        role="agent",
+        process=args.process,
+        clock=cfg.clock,
+        robot_id=cfg.robot_id,
+        settings={
+            "agent": dataclasses.asdict(cfg.agent),
+            "reference_wait_s": cfg.reference_wait_s,
+            "watchdog_s": cfg.watchdog_s,
+        },
+    )
     return AgentService(
         cfg,
         fleet=args.fleet,
@@ -94,6 +109,7 @@ def make_service(
         driver=driver,
         problems=problems,
         inbox=inbox,
+        input_log=InputLog(path_for(args.run_dir, args.process), header),
     )
 
 

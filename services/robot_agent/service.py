@@ -39,6 +39,7 @@ from typing import Any
 
 import zenoh
 
+from conga import input_record as ir
 from conga import keys
 from conga.agent import AgentCore
 from conga.agent_state import replies
@@ -57,6 +58,7 @@ from conga.messages import (
     TeleopKind,
 )
 from services.common.inbox import Inbox
+from services.common.input_log import InputLog
 from services.common.mailbox import RateLimitedLog
 from services.common.receive import SMALL_MESSAGE_BYTES, decoding_callback
 from services.robot_agent.config import ServiceConfig
@@ -99,8 +101,11 @@ class AgentService:
         problems: RateLimitedLog | None = None,
         wall_clock_s: Callable[[], float] = time.monotonic,
         inbox: Inbox | None = None,
+        input_log: InputLog | None = None,
     ) -> None:
         self.core = AgentCore(cfg.agent)
+        self._input_log = input_log
+        """Every call into the core, for ``conga replay --out`` (:mod:`conga.input_record`)."""
         self.problems = problems or RateLimitedLog(log)
         self.inputs = AgentInputs(cfg.robot_id)
         self._cfg = cfg
@@ -264,6 +269,8 @@ class AgentService:
     def _on_teleop(self, cmd: TeleopCommand) -> None:
         if cmd.kind not in (TeleopKind.ESTOP, TeleopKind.RELEASE):
             return  # the agent acts only on these (the line's speed and steering are the coordinator's)
+        if self._input_log is not None:
+            self._input_log.add(ir.AgentTeleop(cmd=cmd))
         why = self.core.teleop(cmd)
         if why is not None:
             self.problems.warning(
@@ -332,6 +339,8 @@ class AgentService:
                 self._status_pub.undeclare()
                 self._status_pub = None
             self._driver.close()
+            if self._input_log is not None:
+                self._input_log.close()
 
     # --- when to compute ---------------------------------------------------------------------------
 
@@ -444,10 +453,13 @@ class AgentService:
         held_r: HeldReferences | None,
         sent_ns: int,
     ) -> None:
-        lockstep = self._cfg.clock == "lockstep"
+        lockstep, input_log = self._cfg.clock == "lockstep", self._input_log
         while self._odometry and (not lockstep or self._odometry[0].stamp_ns <= sent_ns):
             odom = self._odometry.popleft()
             self._odometry_stamp_ns = odom.stamp_ns
+            if input_log is not None:
+                input_log.add(ir.AgentOdometry(stamp_ns=odom.stamp_ns, x_m=odom.x_m, y_m=odom.y_m,
+                                               theta_rad=odom.theta_rad, epoch=odom.epoch))  # fmt: skip
             self.core.on_odometry(
                 odom.stamp_ns, (odom.x_m, odom.y_m, odom.theta_rad), epoch=odom.epoch
             )
@@ -467,6 +479,7 @@ class AgentService:
             reference_stamp_ns=None if held_r is None else held_r.references.stamp_ns,
             coordinator_alive=self.coordinator_alive is not False,
         )
+        by_core = cmd, status
         if self._watchdog is not None and self._cfg.clock == "realtime":
             # Inputs stopped in wall time even if the frame clock has not caught up: stay stopped.
             cmd, status, out = ZERO, self._watchdog, None
@@ -475,6 +488,9 @@ class AgentService:
             frame_wall_ns=wall_ns,
         )  # fmt: skip
         sent = self._send(cmd, status, tag)
+        if input_log is not None:
+            input_log.add(_frame_record(stamp_ns, measured, held_r, by_core, sent,
+                                        self.coordinator_alive is not False))  # fmt: skip
         self._done, self._last_tag = fid, tag
         self._record(stamp_ns, sent, status, out)
 
@@ -609,6 +625,31 @@ class AgentService:
             self.problems.warning("query", "could not answer a state query: %s", exc)
         finally:
             query.drop()
+
+
+def _frame_record(
+    stamp_ns: int,
+    measured: BodyPose | None,
+    held_r: HeldReferences | None,
+    by_core: tuple[Command, Status],
+    sent: Command,
+    coordinator_alive: bool,
+) -> ir.AgentFrame:
+    """The input-log record of one ``AgentCore.on_frame`` call and what came of it."""
+    (cmd, status), refs = by_core, None if held_r is None else held_r.references
+    return ir.AgentFrame(
+        stamp_ns=stamp_ns,
+        measured=measured,
+        reference=None if held_r is None else held_r.mine,
+        reference_stamp_ns=None if refs is None else refs.stamp_ns,
+        reference_frame=None if refs is None else (refs.frame_source, refs.frame_epoch, refs.frame),
+        coordinator_alive=coordinator_alive,
+        u_mps=cmd.u_mps,
+        omega_radps=cmd.omega_radps,
+        status=str(status),
+        sent_u_mps=sent.u_mps,
+        sent_omega_radps=sent.omega_radps,
+    )
 
 
 def _rid(held: HeldReferences) -> FrameId:
