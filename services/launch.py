@@ -47,6 +47,7 @@ from services.telemetry import (
     start_viewer_server,
     viewer_url,
 )
+from services.telemetry.blueprint import frame_from_scenario
 
 log = logging.getLogger("conga.launch")
 
@@ -182,7 +183,7 @@ class Launch:
             rrd_path=self.run_dir / "launcher.rrd",
             viewer_url=None if self.viewer_port is None else viewer_url(self.viewer_port),
         )
-        telemetry.send_blueprint(list(self.scenario.robot_ids))
+        telemetry.send_blueprint(list(self.scenario.robot_ids), frame_from_scenario(self.scenario))
         telemetry.log_scene({r.robot_id: r.kind for r in self.scenario.robots})
         previous = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
         crashed: list[str] = []
@@ -248,7 +249,7 @@ class Launch:
             print(format_table(metrics))
             if any(r.get("fell") for r in metrics["robots"].values()):
                 code = 1  # a fallen robot is a failed run, not only a line in the table
-            print(f"run dir: {self.run_dir}  (replay: rerun {self.run_dir / 'recording.rrd'})")
+            print(f"run dir: {self.run_dir}  (replay: conga replay {self.run_dir})")
         except (ReportError, TelemetryError) as exc:
             print(f"report failed: {exc}")
             code = code or 1
@@ -462,9 +463,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def main(ns: argparse.Namespace) -> int:
-    logging.basicConfig(
-        level=logging.INFO, format="%(asctime)s launcher %(levelname)s: %(message)s"
-    )
+    fmt = "%(asctime)s launcher %(levelname)s: %(message)s"
+    if ns.keyboard and sys.stderr.isatty():
+        fmt = "\r\x1b[K" + fmt  # over the keyboard's status line (it redraws below)
+    logging.basicConfig(level=logging.INFO, format=fmt)
     try:
         scenario = load(ns.scenario)
     except ScenarioError as exc:

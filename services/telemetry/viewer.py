@@ -1,4 +1,5 @@
-"""The rerun CLI: a live viewer server bound to loopback, and merging recordings."""
+"""The rerun CLI: a live viewer server bound to loopback, merging recordings, and the viewer on a
+finished run (`conga replay`), bound to loopback too."""
 
 from __future__ import annotations
 
@@ -8,10 +9,12 @@ import pathlib
 import socket
 import subprocess
 import sys
+import tempfile
 import time
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from typing import IO, Final
 
+from conga import entities
 from services.telemetry.errors import TelemetryError
 
 LOOPBACK_IP: Final = "127.0.0.1"
@@ -103,3 +106,59 @@ def merge_recordings(
         raise TelemetryError(
             f"rerun rrd optimize failed (exit {done.returncode}): {done.stderr.strip()[-2000:]}"
         )
+
+
+def replay_command(
+    rrd: pathlib.Path,
+    blueprint_rbl: pathlib.Path | None = None,
+    *,
+    port: int | None = None,
+    extra: Sequence[str] = (),
+) -> list[str]:
+    """The native viewer on a recording (and a blueprint file), its own gRPC server bound to
+    127.0.0.1 (rerun binds 0.0.0.0 unless told), on ``port`` or a free one."""
+    if port is not None and not 0 < port < 65536:
+        raise TelemetryError(f"viewer port must be in 1..65535, got {port}")
+    cmd = [*rerun_cli_command(), "--bind", LOOPBACK_IP, "--port", str(port or 0)]
+    cmd += [*extra, str(rrd)]
+    if blueprint_rbl is not None:
+        cmd.append(str(blueprint_rbl))
+    return cmd
+
+
+def write_replay_blueprint(
+    rrd: pathlib.Path, out: pathlib.Path, robot_ids: Sequence[str] | None = None
+) -> pathlib.Path:
+    """``out``: the default blueprint framed on the recording's robots (where they stood first,
+    the extent of their motion), for the recording's application id. ``robot_ids`` in line
+    order (the scenario's: the map's colours follow it); default: the recording's, sorted."""
+    from services.telemetry.blueprint import default_blueprint, frame_from_recording
+    from services.telemetry.recordings import read_recording
+
+    rec = read_recording(rrd)
+    ids = list(robot_ids) if robot_ids is not None else robot_ids_of(rec.entities)
+    default_blueprint(ids, frame_from_recording(rec, ids)).save(rec.application_id, out)
+    return out
+
+
+def robot_ids_of(entity_paths: Iterable[str]) -> list[str]:
+    """The robots on a recording's map (``world/robots/<id>/...``), sorted."""
+    prefix = f"{entities.WORLD}/robots/"
+    return sorted(
+        {p[len(prefix) :].split("/", 1)[0] for p in entity_paths if p.startswith(prefix)} - {""}
+    )
+
+
+def open_replay(
+    rrd: pathlib.Path, *, robot_ids: Sequence[str] | None = None, port: int | None = None
+) -> int:
+    """Run the viewer on ``rrd`` in the foreground (the user's: it ends when its window closes)
+    with the default blueprint framed on the run; its exit code."""
+    with tempfile.TemporaryDirectory(prefix="conga-replay-") as tmp:
+        rbl = write_replay_blueprint(rrd, pathlib.Path(tmp) / "replay.rbl", robot_ids)
+        cmd = replay_command(rrd, rbl, port=port)
+        proc = subprocess.Popen(cmd, env=_cli_env())
+        try:
+            return proc.wait()
+        except KeyboardInterrupt:  # Ctrl-C reached the viewer too (same process group)
+            return proc.wait()

@@ -38,7 +38,7 @@ import rerun as rr
 
 from conga import entities
 from conga.kinds import KINDS, Shape
-from services.telemetry.blueprint import default_blueprint
+from services.telemetry.blueprint import MapFrame, default_blueprint, robot_color
 from services.telemetry.errors import TelemetryError
 
 _LOG = logging.getLogger(__name__)
@@ -47,7 +47,10 @@ SIM_TIMELINE: Final = "sim_time"
 APP_ID: Final = "robot_conga"
 ENV_OFF: Final = {"RERUN_ANALYTICS": "0", "RERUN_TELEMETRY_ENABLED": "false"}
 GENERIC_SHAPE: Final = Shape(length_m=0.3, width_m=0.3, height_m=0.3)
-PALETTE: Final = ((230, 80, 60), (60, 140, 230), (70, 180, 90), (230, 170, 40), (160, 90, 200))
+MEASURED_Z_M: Final = 0.45
+"""Arrows above the tallest robot box (Laikago 0.4 m), so the top-down map shows them; the
+measured one on top of the reference."""
+REFERENCE_Z_M: Final = 0.43
 
 
 _RERUN_THREADS: Final = ("ChunkBatcher", "RecordingStream", "file_writer", "tokio-rt-worker",
@@ -98,13 +101,19 @@ def _pose_columns(rows: npt.NDArray[np.float64]) -> rr.ComponentColumnList:
     return rr.Transform3D.columns(translation=_xyz(rows, 0.0), quaternion=quat_xyzw)
 
 
-def _arrow_columns(rows: npt.NDArray[np.float64]) -> rr.ComponentColumnList:
-    length_m = 0.25
-    heading = rows[:, 2]
-    vectors = np.column_stack(
-        [length_m * np.cos(heading), length_m * np.sin(heading), np.zeros(len(rows))]
-    )
-    return rr.Arrows3D.columns(origins=_xyz(rows, 0.02), vectors=vectors)
+def _arrows(length_m: float, z_m: float) -> Shape:
+    def columns(rows: npt.NDArray[np.float64]) -> rr.ComponentColumnList:
+        heading = rows[:, 2]
+        vectors = np.column_stack(
+            [length_m * np.cos(heading), length_m * np.sin(heading), np.zeros(len(rows))]
+        )
+        return rr.Arrows3D.columns(origins=_xyz(rows, z_m), vectors=vectors)
+
+    return columns
+
+
+_measured_arrows = _arrows(0.25, MEASURED_Z_M)
+_reference_arrows = _arrows(0.32, REFERENCE_Z_M)
 
 
 @dataclass(slots=True)
@@ -172,14 +181,14 @@ def _new_robot(rid: str, trail_max_points: int) -> _Robot:
                 entities.world_robot(rid, "trail"), collections.deque(maxlen=trail_max_points)
             ),
         ),
-        measured=_Group(shape=(entities.world_robot(rid, "measured"), _arrow_columns)),
+        measured=_Group(shape=(entities.world_robot(rid, "measured"), _measured_arrows)),
         measured_series=_Group(
             multi=multi("measured", "x", "y", "theta"),
-            shape=(entities.world_robot(rid, "measured"), _arrow_columns),
+            shape=(entities.world_robot(rid, "measured"), _measured_arrows),
         ),
         reference=_Group(
             multi=multi("reference", "x", "y", "theta", "s"),
-            shape=(entities.world_robot(rid, "reference"), _arrow_columns),
+            shape=(entities.world_robot(rid, "reference"), _reference_arrows),
         ),
         errors=_Group(multi=multi("errors", "e1", "e2", "e3")),
         # u and omega stay apart: different units, each plotted for the whole line
@@ -393,7 +402,7 @@ class Telemetry:
         for index, (rid, kind) in enumerate(robots.items()):
             if kind not in KINDS:
                 _LOG.warning("robot %s has unknown kind %r; drawing a generic box", rid, kind)
-            shape, color = shape_for_kind(kind), PALETTE[index % len(PALETTE)]
+            shape, color = shape_for_kind(kind), robot_color(index)
             box = rr.Boxes3D(
                 half_sizes=[[shape.length_m / 2, shape.width_m / 2, shape.height_m / 2]],
                 centers=[[0.0, 0.0, shape.height_m / 2]],
@@ -402,15 +411,20 @@ class Telemetry:
                 fill_mode=rr.components.FillMode.Solid,
             )
             rec.log(entities.world_robot(rid, "truth"), box, static=True)
-            for leaf in ("measured", "reference"):
-                arrow = rr.Arrows3D.from_fields(colors=[color], radii=[0.01])
-                rec.log(entities.world_robot(rid, leaf), arrow, static=True)
+            # truth solid, measured thin and pale, reference wide and translucent: told apart
+            # without the colour, which only says whose they are
+            pale = tuple((c + 2 * 255) // 3 for c in color)
+            measured = rr.Arrows3D.from_fields(colors=[pale], radii=[0.008])
+            rec.log(entities.world_robot(rid, "measured"), measured, static=True)
+            reference = rr.Arrows3D.from_fields(colors=[(*color, 150)], radii=[0.03])
+            rec.log(entities.world_robot(rid, "reference"), reference, static=True)
             trail = rr.LineStrips3D.from_fields(colors=[color], radii=[0.005])
             rec.log(entities.world_robot(rid, "trail"), trail, static=True)
 
-    def send_blueprint(self, robot_ids: Sequence[str]) -> None:
+    def send_blueprint(self, robot_ids: Sequence[str], frame: MapFrame | None = None) -> None:
+        """The default layout (:mod:`.blueprint`); ``frame`` says where the map looks."""
         if self._enabled:
-            self._rec.send_blueprint(default_blueprint(robot_ids), make_active=True)
+            self._rec.send_blueprint(default_blueprint(robot_ids, frame), make_active=True)
 
     # hot path: append to buffers
 
