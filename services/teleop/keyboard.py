@@ -9,6 +9,7 @@ the runner calls it from a ``finally`` after SIGINT / SIGTERM too.
 from __future__ import annotations
 
 import logging
+import math
 import os
 import select
 import termios
@@ -18,14 +19,10 @@ from dataclasses import dataclass
 from types import TracebackType
 from typing import Any
 
-from conga.kinds import TURTLEBOT3
 from conga.messages import TeleopKind
 from services.teleop.script import Planned
 
 _log = logging.getLogger(__name__)
-
-MAX_SPEED_MPS = TURTLEBOT3.max_speed_mps
-"""The default cap; a fleet's own is its slowest kind's (:func:`conga.kinds.line_speed_limit_mps`)."""
 
 HELP = """keyboard teleop:
   left / a      turn left  (by --turn-step-rad)
@@ -45,17 +42,29 @@ class KeyboardError(RuntimeError):
     """Keyboard mode without a terminal, or a terminal that cannot be configured."""
 
 
+def check_steps(turn_step_rad: float, speed_step_mps: float) -> None:
+    """KeyboardError unless both steps are positive and a turn is less than half a circle."""
+    for name, value in (("turn_step_rad", turn_step_rad), ("speed_step_mps", speed_step_mps)):
+        if not (math.isfinite(value) and value > 0):
+            raise KeyboardError(f"{name}: must be finite and > 0, got {value!r}")
+    if not turn_step_rad < math.pi:  # a TeleopCommand's turn is within ±π
+        raise KeyboardError(f"turn_step_rad: must be < pi, got {turn_step_rad!r}")
+
+
 @dataclass(frozen=True, kw_only=True)
 class KeyBindings:
+    max_speed_mps: float
+    """The fastest the keys may ask: the line's slowest kind's limit
+    (:func:`conga.kinds.line_speed_limit_mps`); no default, so no fleet gets another's cap."""
     turn_step_rad: float = 0.2
     speed_step_mps: float = 0.02
-    max_speed_mps: float = MAX_SPEED_MPS
 
     def __post_init__(self) -> None:
-        for name in ("turn_step_rad", "speed_step_mps", "max_speed_mps"):
-            value = getattr(self, name)
-            if not value > 0:
-                raise KeyboardError(f"{name}: must be > 0, got {value!r}")
+        check_steps(self.turn_step_rad, self.speed_step_mps)
+        if not (math.isfinite(self.max_speed_mps) and self.max_speed_mps > 0):
+            raise KeyboardError(
+                f"max_speed_mps: must be finite and > 0, got {self.max_speed_mps!r}"
+            )
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -184,7 +193,7 @@ class KeyboardSource:
 
     def __init__(self, reader: KeyboardReader, bindings: KeyBindings, speed_mps: float) -> None:
         self._reader = reader
-        self._bindings = bindings
+        self.bindings = bindings
         self.speed_mps = speed_mps
         self.finished = False
         """Set by the quit key; the keys after it in the same read are ignored."""
@@ -200,7 +209,7 @@ class KeyboardSource:
                 _log.info("quit key: stopping")
                 self.finished = True
                 break
-            action = key_to_action(key, self.speed_mps, self._bindings)
+            action = key_to_action(key, self.speed_mps, self.bindings)
             if action is None:
                 continue
             if action.kind is TeleopKind.SPEED:

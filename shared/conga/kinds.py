@@ -89,9 +89,17 @@ def default_gains(name: str, fleet_kinds: Iterable[str]) -> Gains:
     return MIXED_GAINS if len(set(fleet_kinds)) > 1 else kind(name).gains
 
 
+def slowest_kind(fleet_kinds: Iterable[str]) -> RobotKind:
+    """The kind whose speed limit is the line's (ValueError for an empty fleet)."""
+    kinds = [kind(k) for k in fleet_kinds]
+    if not kinds:
+        raise ValueError("fleet_kinds: a line needs at least one robot")
+    return min(kinds, key=lambda k: k.max_speed_mps)
+
+
 def line_speed_limit_mps(fleet_kinds: Iterable[str]) -> float:
     """The fastest a line can go: its slowest robot's limit."""
-    return min(kind(k).max_speed_mps for k in fleet_kinds)
+    return slowest_kind(fleet_kinds).max_speed_mps
 
 
 MAX_SPEED_MPS = 5.0 * max(k.limits.u_max_mps for k in KINDS.values())

@@ -99,7 +99,7 @@ def test_script_none_lost_in_order_on_a_ragged_clock() -> None:
 
 # --- keys ----------------------------------------------------------------------------------------
 
-B = KeyBindings()
+B = KeyBindings(max_speed_mps=0.22)
 
 
 @pytest.mark.parametrize(
@@ -128,11 +128,15 @@ def test_key_mapping(key: str, speed: float, action: KeyAction | None) -> None:
 
 
 def test_key_steps_follow_the_bindings() -> None:
-    b = KeyBindings(turn_step_rad=0.5, speed_step_mps=0.05)
+    b = KeyBindings(turn_step_rad=0.5, speed_step_mps=0.05, max_speed_mps=0.22)
     assert key_to_action("a", 0.1, b) == KeyAction(kind=TeleopKind.TURN, value=0.5)
     assert key_to_action("w", 0.1, b) == KeyAction(kind=TeleopKind.SPEED, value=0.15)
     with pytest.raises(KeyboardError, match="turn_step_rad"):
-        KeyBindings(turn_step_rad=0.0)
+        KeyBindings(turn_step_rad=0.0, max_speed_mps=0.22)
+    with pytest.raises(KeyboardError, match="turn_step_rad: must be < pi"):
+        KeyBindings(turn_step_rad=3.5, max_speed_mps=0.22)  # a TeleopCommand turn is within ±π
+    with pytest.raises(KeyboardError, match="max_speed_mps"):
+        KeyBindings(max_speed_mps=float("nan"))
 
 
 @pytest.mark.parametrize(
@@ -149,7 +153,6 @@ def test_the_keyboard_may_ask_up_to_the_lines_slowest_kind(scenario: str, cap_mp
     assert key_to_action("up", cap_mps, bindings) == up
     below = key_to_action("w", 0.5, bindings)
     assert below is not None and below.value == pytest.approx(min(0.52, cap_mps))
-    assert bindings_from(ns).max_speed_mps == pytest.approx(0.22)  # no scenario: the TB3's
 
 
 def test_split_keys() -> None:
@@ -206,7 +209,7 @@ def test_reader_restores_the_terminal_on_an_exception(terminal: tuple[int, int])
 
 def test_quit_key_ends_the_keyboard_source(terminal: tuple[int, int]) -> None:
     master, slave = terminal
-    source = KeyboardSource(KeyboardReader(slave), KeyBindings(), speed_mps=0.18)
+    source = KeyboardSource(KeyboardReader(slave), B, speed_mps=0.18)
     source.start()
     try:
         os.write(master, b"wwqa")
