@@ -146,15 +146,22 @@ def _observed(run: Run) -> dict[str, Any]:
     return json.loads(path.read_text()) if path.exists() else {}
 
 
-def _wait(what: str, ok: Callable[[], float | None], timeout_s: float) -> float:
-    """Poll until ``ok()`` gives a wall time; that time."""
+def _wait(
+    what: str, ok: Callable[[], float | None], timeout_s: float, logs: tuple[Path, ...] = ()
+) -> float:
+    """Poll until ``ok()`` gives a wall time; that time. On a timeout the failure carries the
+    last lines of ``logs`` (the run's directory is gone by the time anyone looks)."""
     deadline = time.time() + timeout_s
     while time.time() < deadline:
         found = ok()
         if found is not None:
             return float(found)
         time.sleep(0.1)
-    pytest.fail(f"timed out after {timeout_s} s waiting for {what}")
+    tails = []
+    for log_path in logs:
+        lines = log_path.read_text(errors="replace").splitlines() if log_path.exists() else []
+        tails.append(f"--- {log_path.name} (last 15 lines)\n" + "\n".join(lines[-15:]))
+    pytest.fail(f"timed out after {timeout_s} s waiting for {what}\n" + "\n".join(tails))
 
 
 def _helper(run: Run, host: str, name: str, script: str, *args: str) -> subprocess.Popen[str]:
@@ -214,7 +221,11 @@ def _timeline(run: Run, configs: dict[str, Path], relay: subprocess.Popen[str]) 
                 for x in ROBOTS]  # fmt: skip
         return None if None in back else kill + max(b or 0.0 for b in back)
 
-    run.t["line_back"] = _wait("the agents' inputs after the router restart", line_back, 30)
+    diagnose = (run.log("router"), coordinator, run.log("sim"),
+                *(run.log(f"agent-{x}") for x in ROBOTS))  # fmt: skip
+    run.t["line_back"] = _wait(
+        "the agents' inputs after the router restart", line_back, 30, diagnose
+    )
     time.sleep(2.5)
     run.t["partition"] = time.time()
     lan.partition(f"{VICTIM}h")
@@ -227,7 +238,7 @@ def _timeline(run: Run, configs: dict[str, Path], relay: subprocess.Popen[str]) 
         later = [(t, c) for t, c in rosters(coordinator) if t > run.t["heal"]]
         return next((t for t, c in later if c["order"][-1:] == [VICTIM]), None)
 
-    run.t["joined"] = _wait(f"{VICTIM} joining at the tail", at_tail, 40)
+    run.t["joined"] = _wait(f"{VICTIM} joining at the tail", at_tail, 40, diagnose)
     time.sleep(2.0)
     run.t["end"] = time.time()
 
