@@ -80,6 +80,8 @@ class Launch:
     duration_s: float
     gui: bool = False
     keyboard: bool = False
+    report_run: bool = True
+    """Report on the run at its end (False: no child recorded anything to report on)."""
     connect: str | None = None
     """An existing router to join (``--connect``); None: the launcher's own loopback hub."""
     census: BusCensus | None = None
@@ -244,6 +246,8 @@ class Launch:
                     f"child {name} failed (exit {exit_codes[name]}); see {self.run_dir / name}.log"
                 )
             code = 1
+        if not self.report_run:
+            return code
         try:
             metrics = report(self.run_dir, clock=self.clock)
             print(format_table(metrics))

@@ -5,13 +5,15 @@ command is late when the coordinator or an agent waits for a core. The launcher 
 raise the priority of the control processes (``--priority``), where the OS permits it:
 
 * ``realtime``: ``SCHED_FIFO`` — they preempt every ordinary process as soon as a message wakes
-  them. The frame source (mocap_sim, which is also the robots' world here, or the localisation
-  bridge) ranks above the coordinator and the agents, and those two rank equal: an agent woken by
-  the references then waits for the coordinator to finish handing them to every peer instead of
-  preempting it mid fan-out (measured: with agents above the coordinator, 26.7 % of a 4-robot
-  line's commands missed their frame and the references reached the last peers after the first
-  commands; with this order 6.2 %, same machine, minutes apart). Linux keeps 5 % of each second
-  for ordinary processes (``kernel.sched_rt_runtime_us``) whatever they do.
+  them. Earlier stages of a frame's path rank higher: the frame source (mocap_sim, which is also
+  the robots' world here, or the localisation bridge) above the coordinator above the agents, so
+  the references every robot waits for are never held up by one agent's work, and a woken agent
+  does not preempt the coordinator halfway through handing the references to the other peers.
+  Measured on this 2-core machine, 4 TurtleBot3s at 120 Hz, two 12 s runs each, minutes apart:
+  this order 5.7 / 6.4 % of commands missed their frame (p50 3.7 ms); all three equal 5.9 / 6.5 %
+  (p50 4.2 ms); the frame source first and the agents equal to the coordinator 8.4 / 13.2 % (p50
+  4.4 ms); agents above the coordinator above the frame source 26.7 % (one run). Linux keeps 5 %
+  of each second for ordinary processes (``kernel.sched_rt_runtime_us``) whatever they do.
 * ``nice``: nice -10 (the same order by weight, without preemption);
 * ``normal``: nothing;
 * ``auto`` (default): ``realtime`` if permitted (root or ``RLIMIT_RTPRIO``) and the kernel
@@ -19,7 +21,8 @@ raise the priority of the control processes (``--priority``), where the OS permi
 
 Lockstep runs are never raised (they are not real time, and would take the whole machine). Teleop
 and the launcher stay ordinary. A raised process that keeps a core busy (over 90 % for 2 s: a
-fault, or more work than the computer has) is put back to an ordinary one by the launcher
+fault, or more work than the computer has; watched from 8 s after its start, since starting up
+takes a core for a second or two) is put back to an ordinary one by the launcher
 (:class:`HogGuard`), so a realtime fleet can never take a computer over. Every thread of the process is changed (zenoh's and rerun's
 threads too), and threads it starts later inherit it. What was done is logged and written into
 ``run.json``.
@@ -38,11 +41,13 @@ PRIORITIES = ("auto", "realtime", "nice", "normal")
 FIFO_BASE = 10
 """SCHED_FIFO priority of stage 0; stage n runs at FIFO_BASE + n."""
 NICE = -10
-_STAGES = {"mocap_sim": 2, "localisation": 2, "coordinator": 1, "robot_agent": 1}
+_STAGES = {"mocap_sim": 2, "localisation": 2, "coordinator": 1, "robot_agent": 0}
 GUARD_FIFO = FIFO_BASE + 10
 """SCHED_FIFO priority of the launcher's hog guard thread: above every process it guards, or a
 spinning agent would starve the very thread meant to demote it."""
 GUARD_PERIOD_S = 0.25
+STARTUP_GRACE_S = 8.0
+"""A raised process is watched from this long after it started: before, it imports and builds."""
 
 log = logging.getLogger("conga.priority")
 
@@ -174,7 +179,7 @@ def _cpu_s(pid: int) -> float | None:
 class _Watched:
     process: str
     since_s: float
-    cpu_s: float
+    cpu_s: float | None  # None: still starting (the window opens at since_s)
 
 
 class HogGuard:
@@ -184,9 +189,12 @@ class HogGuard:
     in a realtime run, ranks above every guarded process (:data:`GUARD_FIFO`).
     """
 
-    def __init__(self, *, limit: float = 0.9, window_s: float = 2.0) -> None:
+    def __init__(
+        self, *, limit: float = 0.9, window_s: float = 2.0, grace_s: float = STARTUP_GRACE_S
+    ) -> None:
         self._limit = limit
         self._window_s = window_s
+        self._grace_s = grace_s
         self._watched: dict[int, _Watched] = {}
         self._lock = threading.Lock()
         self._stop = threading.Event()
@@ -197,16 +205,25 @@ class HogGuard:
         """How the guard thread ran: ``SCHED_FIFO <n>``, ``normal`` (not permitted) or ``none``."""
 
     def watch(self, pid: int, process: str, now_s: float) -> None:
-        cpu = _cpu_s(pid)
-        if cpu is not None:
-            with self._lock:
-                self._watched[pid] = _Watched(process, now_s, cpu)
+        """Watch ``pid`` from ``grace_s`` after ``now_s`` (a process starting up imports and
+        builds at full speed for a second or two: that is not hogging)."""
+        with self._lock:
+            self._watched[pid] = _Watched(process, now_s + self._grace_s, None)
 
     def check(self, now_s: float) -> list[str]:
         """Demote what hogged over the last window; the processes demoted now."""
         out = []
         with self._lock:
             for pid, w in list(self._watched.items()):
+                if w.cpu_s is None:
+                    if now_s < w.since_s:
+                        continue
+                    cpu = _cpu_s(pid)
+                    if cpu is None:
+                        del self._watched[pid]
+                    else:  # started: the first window opens now
+                        self._watched[pid] = _Watched(w.process, now_s, cpu)
+                    continue
                 if now_s - w.since_s < self._window_s:
                     continue
                 cpu = _cpu_s(pid)

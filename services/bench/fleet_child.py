@@ -125,6 +125,8 @@ class BenchLaunch(launch.Launch):
                 child.argv += self.agent_args
             if self.no_rrd:
                 child.argv.append("--no-rrd")
+        if self.no_rrd:
+            self.report_run = False  # nothing recorded: the run's figures are the observer's
         if self.agent_hosts > 0:
             self._host_agents()
 

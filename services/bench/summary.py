@@ -209,15 +209,18 @@ def run(ctx: Context) -> Table:
                      None, f"<= {RECORDING_MB:g} MB", _verdict(mb, RECORDING_MB)))  # fmt: skip
     off = ctx.fleet("sum-rt4-norrd", _scenario(sizes[0]),
                     options("realtime", duration_s, no_rrd=True))  # fmt: skip
-    if off.ok:
+    off_ms = observer_latency_ms(off)
+    # Nothing recorded, nothing reported: the run counts when it ended well and was observed.
+    if off.returncode == 0 and len(off_ms) >= 100:
         on50 = float(np.median(np.concatenate([observer_latency_ms(r) for r in four])))
-        off50 = float(np.median(observer_latency_ms(off)))
+        off50 = float(np.median(off_ms))
         s.telemetry_ratio = on50 / off50
         rows.append(_row("command latency p50, recording on / off", on50,
                          f"off: {off50:.2f} ms (observer)", s.telemetry_ratio,
                          f"<= {TELEMETRY_RATIO:g}x", _verdict(s.telemetry_ratio, TELEMETRY_RATIO)))  # fmt: skip
     else:
-        notes.append(f"the recording-off run failed: {off.status}")
+        notes.append(f"the recording-off run failed (exit {off.returncode}, "
+                     f"{len(off_ms)} commands observed): {off.run_dir}")  # fmt: skip
 
     # --- lockstep: speed, CPU per frame against one process, tracking against realtime -------
     ls = require(ctx.fleet("sum-ls4", _scenario(sizes[0]), lockstep(duration_s)))

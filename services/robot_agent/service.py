@@ -7,13 +7,15 @@ a restarted coordinator's state query, :mod:`conga.agent_state`), the coordinato
 the driver's odometry. Every subscriber feeds one :class:`~services.common.inbox.Inbox`: samples
 are decoded and handled on the loop's own thread, in link order.
 
-In realtime the localisation frames themselves are subscribed to only while they are needed (a
-receive per frame and agent is the largest cost of a line on a small computer, see ``conga
-bench``): before the first references, while the coordinator's token is missing, while references
-are late (none for :data:`LATE_PERIODS` frame periods) and while the watchdog holds; then for
+The localisation frames themselves are subscribed to only while they are needed (a receive per
+frame and agent is the largest cost of a line on a small computer, see ``conga bench``): before
+the first references, while the coordinator's token is missing, while references are late (none
+for :data:`LATE_PERIODS` frame periods) and while the watchdog holds; then for
 :data:`FRAMES_LINGER_S` more. (The frame during which the coordinator dies therefore goes
-unanswered: the base keeps its last command for that frame.) In lockstep, where the simulator
-waits for an answer to every frame, they are always subscribed. While frames come, the rule for frame k is: compute when the References
+unanswered: in realtime the base keeps its last command for that frame; in lockstep the
+simulator waits its timeout for it once.) Lockstep is no exception: the references of frame k
+carry this robot's pose in frame k, so an agent computes the same command from them with or
+without the frame. While frames come, the rule for frame k is: compute when the References
 of frame k are in; when frame k is in but its references are not, after ``reference_wait_s`` of
 wall time, with the newest references (the core calls them stale if they are too old), and then
 at once for later frames until references come on time again; at once when the coordinator's
@@ -212,8 +214,6 @@ class AgentService:
 
     def _frames_reason(self, now_s: float) -> str | None:
         """Why the frames are needed now (None: the references stand for them)."""
-        if self._cfg.clock == "lockstep":
-            return "lockstep"  # the simulator waits for an answer to every frame, whatever comes
         if self._coordinator_alive is not True:
             return "no coordinator"
         held_r = self.inputs.references

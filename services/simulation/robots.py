@@ -46,7 +46,9 @@ class CanFall(Protocol):
 
 def has_fallen(body: Robot) -> bool:
     """Whether ``body`` is a robot that can fall and has fallen (latched)."""
-    return isinstance(body, CanFall) and body.fallen
+    # getattr, not isinstance(body, CanFall): a runtime Protocol check walks the protocol's
+    # attributes on every call (7 % of mocap_sim's time at 120 Hz, called per robot and frame).
+    return bool(getattr(body, "fallen", False))
 
 
 Spawner = Callable[[World, str, Pose2D], tuple[DrivenRobot, DiffDriveFirmware]]

@@ -570,12 +570,21 @@ def test_references_on_time_stand_for_the_frames_which_are_then_not_received(rig
     assert all(s.u_mps == pytest.approx(U, abs=1e-12) for s in rig.answers[1:])
 
 
-def test_in_lockstep_the_frames_stay_subscribed(rigs: Any) -> None:
-    """The simulator waits for an answer to every frame: the agent must see each one."""
+def test_in_lockstep_too_references_stand_for_the_frames_and_every_frame_is_answered(
+    rigs: Any,
+) -> None:
+    """The simulator waits for an answer to every frame; the references of frame k carry the
+    robot's pose in it, so the frames go once references come (a receive less per frame) and
+    the answers are the same as while the frames were held."""
     rig = rigs(service_config("lockstep"))
-    rig.run(range(360))  # 3 s
+    rig.run(range(240))  # 2 s: still lingering
     assert frames_subscribed(rig)
-    assert rig.answered() == Counter(range(360))
+    with_frames = [(s.u_mps, s.omega_radps, s.status) for s in rig.answers[1:240]]
+    rig.run(range(240, 480))
+    assert not frames_subscribed(rig) and rig.service.inputs.frame is None
+    assert rig.answered() == Counter(range(480))
+    without = [(s.u_mps, s.omega_radps, s.status) for s in rig.answers[241:480]]
+    assert set(with_frames) == set(without) == {(with_frames[0][0], 0.0, Status.TRACKING)}
 
 
 def test_a_frame_behind_the_answered_references_is_not_waited_on(rigs: Any) -> None:

@@ -414,6 +414,28 @@ def test_restarted_agent_rejoins_at_the_tail_once_the_line_has_passed() -> None:
     assert 0.9 < outs[-1].gaps_m["tb2"] < 1.4  # still closing up at the spacing rate
 
 
+def test_a_token_lost_and_back_between_two_frames_is_no_loss() -> None:
+    """Zenoh re-routes tokens while peers link up: seen as (lost, alive) before one frame, the
+    line was re-formed around two robots that never left (a 4-robot realtime start)."""
+    core = CoordinatorCore.from_scenario(scenario())
+    fleet = Fleet.start(core)
+    fleet.run(1.0)
+    for rid in ("tb1", "tb0"):
+        core.on_alive(rid, False)
+    for rid in ("tb0", "tb1"):
+        core.on_alive(rid, True)
+    outs = fleet.run(2.0)
+    assert roster_events(outs) == []
+    assert core.order == ("tb0", "tb1", "tb2", "tb3")
+    # a loss that lasts to the frame is still a loss, and a return after it a restart
+    core.on_alive("tb2", False)
+    outs = fleet.run(0.5)
+    core.on_alive("tb2", True)
+    outs += fleet.run(0.5)
+    reasons = [(ev["reason"], ev["robot"]) for _, ev in roster_events(outs)]
+    assert reasons[:2] == [("liveliness", "tb2"), ("restarted", "tb2")]
+
+
 # --- watchdogs ---------------------------------------------------------------------------------------
 
 

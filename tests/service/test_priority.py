@@ -56,9 +56,10 @@ def test_the_policy_follows_the_clock_and_the_request() -> None:
         priority.resolve("high", "realtime")
 
 
-def test_the_frame_source_ranks_above_the_coordinator_and_agents_who_rank_equal() -> None:
+def test_earlier_stages_of_the_frames_path_rank_higher() -> None:
     assert priority.stage("mocap_sim") == priority.stage("localisation") == 2
-    assert priority.stage("coordinator") == priority.stage("robot_agent_tb3") == 1
+    assert priority.stage("coordinator") == 1
+    assert priority.stage("robot_agent_tb3") == 0
     assert priority.stage("teleop") is None and priority.stage("launcher") is None
     assert priority.stage("robot_agentish") is None
 
@@ -68,7 +69,7 @@ def test_realtime_raises_every_thread_by_stage_and_restore_undoes_it(child: obje
     proc = child(IDLE)  # type: ignore[operator]
     wait_threads(proc.pid, 2)
     got = priority.apply(proc.pid, "robot_agent_tb0", "realtime")
-    agent_fifo = priority.FIFO_BASE + 1
+    agent_fifo = priority.FIFO_BASE
     assert (got.policy, got.value, got.error) == ("SCHED_FIFO", agent_fifo, None)
     for tid in threads(proc.pid):
         assert os.sched_getscheduler(tid) == os.SCHED_FIFO
@@ -96,7 +97,7 @@ def test_nice_and_not_a_control_process(child: object) -> None:
 def test_a_raised_process_that_hogs_a_core_is_put_back(child: object) -> None:
     hog = child(SPIN)  # type: ignore[operator]
     idle = child(IDLE)  # type: ignore[operator]
-    guard = priority.HogGuard(limit=0.5, window_s=1.0)
+    guard = priority.HogGuard(limit=0.5, window_s=1.0, grace_s=0.5)
     for proc, name in ((hog, "robot_agent_hog"), (idle, "coordinator")):
         priority.apply(proc.pid, name, "nice")  # nice, not FIFO: a spinning FIFO test is unkind
         guard.watch(proc.pid, name, time.monotonic())
@@ -115,7 +116,7 @@ def test_a_raised_process_that_hogs_a_core_is_put_back(child: object) -> None:
 @pytest.mark.skipif(os.geteuid() != 0, reason="SCHED_FIFO needs root here")
 def test_the_guard_thread_ranks_above_what_it_guards_and_demotes_on_its_own(child: object) -> None:
     hog = child(SPIN)  # type: ignore[operator]
-    guard = priority.HogGuard(limit=0.5, window_s=1.0)
+    guard = priority.HogGuard(limit=0.5, window_s=1.0, grace_s=0.5)
     priority.apply(hog.pid, "robot_agent_hog", "nice")
     guard.watch(hog.pid, "robot_agent_hog", time.monotonic())
     guard.start(fifo=True, period_s=0.1)
@@ -134,6 +135,39 @@ def test_the_guard_thread_ranks_above_what_it_guards_and_demotes_on_its_own(chil
         guard.stop()
     assert guard.demoted == ["robot_agent_hog"]
     assert os.getpriority(os.PRIO_PROCESS, hog.pid) == 0
+
+
+STARTS_BUSY = (
+    "import time\nend = time.monotonic() + 1.5\nwhile time.monotonic() < end: pass\ntime.sleep(60)"
+)
+
+
+@pytest.mark.skipif(os.geteuid() != 0, reason="raising needs root here")
+def test_a_busy_start_up_is_not_hogging(child: object) -> None:
+    """Imports and set-up take a core for a second or two: the guard looks only after its grace
+    (the coordinator was demoted at every start before it had one)."""
+    starting = child(STARTS_BUSY)  # type: ignore[operator]
+    spinner = child(SPIN)  # type: ignore[operator]
+    guard = priority.HogGuard(limit=0.5, window_s=1.0, grace_s=2.0)
+    t0 = time.monotonic()
+    for proc, name in ((starting, "coordinator"), (spinner, "robot_agent_hog")):
+        priority.apply(proc.pid, name, "nice")
+        guard.watch(proc.pid, name, t0)
+    demoted: list[str] = []
+    while time.monotonic() - t0 < 2.0:  # within the grace nobody is judged, not even a spinner
+        demoted += guard.check(time.monotonic())
+        time.sleep(0.1)
+    assert demoted == []
+    deadline = time.monotonic() + 20.0
+    while "robot_agent_hog" not in guard.demoted:
+        assert time.monotonic() < deadline, "the spinner was never demoted after the grace"
+        guard.check(time.monotonic())
+        time.sleep(0.1)
+    for _ in range(15):  # 1.5 s more: windows over the idle one after its busy start
+        guard.check(time.monotonic())
+        time.sleep(0.1)
+    assert guard.demoted == ["robot_agent_hog"]
+    assert os.getpriority(os.PRIO_PROCESS, starting.pid) == priority.NICE
 
 
 _RECORDING_CHILD = """

@@ -96,9 +96,20 @@ class RosterSteps(CoreState):
 
     def _membership(self) -> None:
         changes, self._alive_events = self._alive_events, []
+        # Liveliness is acted on at frames, so what counts is each token's state now: a token
+        # lost and back between two frames (Zenoh re-routing it while peers link up, a transport
+        # replaced) was never acted on and is no loss. A real restart takes a process start,
+        # far longer than a frame.
+        final: dict[str, bool] = {}
         for rid, alive in changes:
+            final[rid] = alive
+        for rid, alive in final.items():
             was = self._alive.get(rid)
             self._alive[rid] = alive
+            if alive and was is True:
+                if (rid, False) in changes:
+                    log.info("%s: liveliness token lost and back before a frame: no loss", rid)
+                continue
             if not alive and rid in self._order:
                 self._lose(rid, mb.LIVELINESS)
             elif not alive and rid in self._waiting:
