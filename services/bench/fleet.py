@@ -133,6 +133,9 @@ class FleetOptions:
     priority: str = "auto"
     no_rrd: bool = False
     """No process writes a recording (the telemetry-cost comparison)."""
+    observe: bool = True
+    """The bench's observer peer (frames, references, commands: ~6 receives per frame on the
+    same 2 cores); False for the runs whose figures are mocap_sim's own."""
     timeout_s: float = 900.0
 
 
@@ -186,6 +189,8 @@ def start(work_dir: Path, name: str, scenario: Path, options: FleetOptions) -> F
     argv += ["--priority", options.priority]
     if options.no_rrd:
         argv.append("--no-rrd")
+    if not options.observe:
+        argv.append("--no-observer")
     env = dict(os.environ, RERUN_ANALYTICS="0", RERUN_TELEMETRY_ENABLED="false")
     out = (run_dir / "bench_launcher.log").open("wb")
     load_before = load_text()

@@ -110,6 +110,7 @@ class BenchLaunch(launch.Launch):
     profile_delay_s: float = 2.0
     agent_hosts: int = 0
     no_rrd: bool = False
+    observe: bool = True
     observer: _Observer = field(default_factory=_Observer)
     _pids: dict[str, int] = field(default_factory=dict)
     _sampler: Sampler | None = None
@@ -158,11 +159,12 @@ class BenchLaunch(launch.Launch):
         priority.apply(os.getpid(), "robot_agent", self._policy)
         (port,) = free_ports(1)
         cfg = BusConfig(listen=(endpoint(port),), connect=(endpoint(self.hub_port),))
-        self._obs_session = open_session(cfg)
-        s, obs = self._obs_session, self.observer
-        s.declare_subscriber(keys.frames(self.fleet), obs.on_tick)
-        s.declare_subscriber(keys.all_commands(self.fleet), obs.on_command)
-        s.declare_subscriber(keys.references(self.fleet), obs.on_reference)
+        if self.observe:
+            self._obs_session = open_session(cfg)
+            s, obs = self._obs_session, self.observer
+            s.declare_subscriber(keys.frames(self.fleet), obs.on_tick)
+            s.declare_subscriber(keys.all_commands(self.fleet), obs.on_command)
+            s.declare_subscriber(keys.references(self.fleet), obs.on_reference)
         self._sampler = Sampler(pids=lambda: dict(self._pids))
         self._sampler.start()
         if self.profile:
@@ -232,6 +234,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--profile-delay-s", type=float, default=2.0)
     p.add_argument("--agent-hosts", type=int, default=0, help="run the agents in N processes")
     p.add_argument("--no-rrd", action="store_true", help="no child writes a recording")
+    p.add_argument(
+        "--no-observer", action="store_true", help="no observer peer (mocap_sim's figures only)"
+    )
     ns = p.parse_args(argv)
     logging.basicConfig(
         level=logging.INFO, format="%(asctime)s launcher %(levelname)s: %(message)s"
@@ -262,6 +267,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         agent_hosts=ns.agent_hosts,
         priority=ns.priority,
         no_rrd=ns.no_rrd,
+        observe=not ns.no_observer,
     )
     try:
         return run.run()

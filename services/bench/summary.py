@@ -93,23 +93,6 @@ def _scenario(size: FleetSize) -> dict[str, Any]:
     return fleet.patched(data, mocap={"rate_hz": size.rate_hz})
 
 
-def observer_latency_ms(result: FleetResult) -> np.ndarray:
-    """Frame published -> command seen by the bench's observer (first command per frame and
-    robot): the same measure with the recording on or off (mocap_sim's own figure is in the
-    recording)."""
-    out: list[float] = []
-    for cmds in result.commands.values():
-        if cmds.ndim != 2 or cmds.shape[1] < 3:
-            continue
-        seen: set[int] = set()
-        for t_cmd, k, pose_sent in cmds.tolist():
-            if k in seen or pose_sent <= 0:
-                continue
-            seen.add(k)
-            out.append((t_cmd - pose_sent) * 1e-6)
-    return np.array(out)
-
-
 def _verdict(value: float | None, target: float, *, below: bool = True) -> str:
     if value is None or not math.isfinite(value):
         return "not measured"
@@ -168,7 +151,7 @@ def run(ctx: Context) -> Table:
         for i in range(runs_each):
             name = f"sum-rt{size.robots}-{size.rate_hz:.0f}hz-{i}"
             results.setdefault(size, []).append(
-                ctx.fleet(name, _scenario(size), options("realtime", duration_s))
+                ctx.fleet(name, _scenario(size), options("realtime", duration_s, observe=False))
             )
     after = zenoh_floor.measure(samples=samples, priority=policy)
     chain = np.concatenate([before.chain3_ms, after.chain3_ms])
@@ -208,19 +191,17 @@ def run(ctx: Context) -> Table:
     rows.append(_row("recording MB per robot-minute @ 120 Hz", mb, "recording.rrd of the runs",
                      None, f"<= {RECORDING_MB:g} MB", _verdict(mb, RECORDING_MB)))  # fmt: skip
     off = ctx.fleet("sum-rt4-norrd", _scenario(sizes[0]),
-                    options("realtime", duration_s, no_rrd=True))  # fmt: skip
-    off_ms = observer_latency_ms(off)
-    # Nothing recorded, nothing reported: the run counts when it ended well and was observed.
-    if off.returncode == 0 and len(off_ms) >= 100:
-        on50 = float(np.median(np.concatenate([observer_latency_ms(r) for r in four])))
-        off50 = float(np.median(off_ms))
+                    options("realtime", duration_s, no_rrd=True, observe=False))  # fmt: skip
+    # mocap_sim's own p50 (frame published -> command in, every command), recorded or not.
+    off50 = off.mocap.get("p50", math.nan)
+    if off.returncode == 0 and off.mocap.get("n", 0.0) >= 100 and off50 > 0:
+        on50 = float(np.median([r.mocap["p50"] for r in four]))
         s.telemetry_ratio = on50 / off50
         rows.append(_row("command latency p50, recording on / off", on50,
-                         f"off: {off50:.2f} ms (observer)", s.telemetry_ratio,
+                         f"off: {off50:.2f} ms (mocap_sim)", s.telemetry_ratio,
                          f"<= {TELEMETRY_RATIO:g}x", _verdict(s.telemetry_ratio, TELEMETRY_RATIO)))  # fmt: skip
     else:
-        notes.append(f"the recording-off run failed (exit {off.returncode}, "
-                     f"{len(off_ms)} commands observed): {off.run_dir}")  # fmt: skip
+        notes.append(f"the recording-off run failed (exit {off.returncode}): {off.run_dir}")
 
     # --- lockstep: speed, CPU per frame against one process, tracking against realtime -------
     ls = require(ctx.fleet("sum-ls4", _scenario(sizes[0]), lockstep(duration_s)))
