@@ -92,6 +92,7 @@ services = ["sim"]
 ACL_LOG = "warn,zenoh::net::routing::interceptor::access_control=debug"
 DELAY_MS, LOSS_PERCENT, PARTITION_S = 30, 5, 3.0
 ATTACK_S = 3.0
+ROUTER_DOWN_S = 1.0
 REFUSALS = {
     "no_certificate": "peer sent no certificates",
     "other_ca_certificate": "invalid peer certificate: UnknownIssuer",
@@ -210,6 +211,9 @@ def _timeline(run: Run, configs: dict[str, Path], relay: subprocess.Popen[str]) 
     offset = f.log_size("router")
     run.t["router_kill"] = kill = time.time()
     f.kill("router")
+    # Down for a while, as a router host that reboots: back within the agents' 250 ms watchdog
+    # (it restarted in ~200 ms on a quiet machine), not every robot would have to stop.
+    time.sleep(ROUTER_DOWN_S)
     f.start("router", env={"RUST_LOG": ACL_LOG})
     assert f.wait_log("router", "zenoh router on", 30, offset=offset)
     opened = first_after(zenoh_log_times(run.log("router"), "Access control is enabled"), kill)
