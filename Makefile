@@ -67,7 +67,7 @@ demo: install
 sim: install
 	$(BIN)/conga sim $(SCENARIO)
 
-# Benchmarks (< 15 min here; bench-quick < 3 min): tables on stdout, numbers in bench/results.json.
+# Benchmarks (~25 min here; bench-quick ~3 min): tables on stdout, numbers in bench/results.json.
 bench: install laikago
 	$(BIN)/conga bench
 

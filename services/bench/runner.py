@@ -1,6 +1,6 @@
 """`conga bench [--quick] [--only NAME]`: run the benchmarks, print their tables, write results.json.
 
-Full (``make bench``, < 15 min here): every benchmark. ``--quick`` (< 3 min): the latency pair
+Full (``make bench``, ~25 min here): every benchmark. ``--quick`` (~3 min): the latency pair
 (raw Zenoh floor + a short 4-robot realtime fleet run) and the in-process parts of the others;
 benchmarks that are fleet runs only (rate, scale, lockstep, lease) are skipped. Fleet runs live under a
 work directory (a temporary one unless ``--work-dir``, removed at the end unless ``--keep``),
