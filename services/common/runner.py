@@ -10,6 +10,7 @@ returns the exit code.
 from __future__ import annotations
 
 import argparse
+import faulthandler
 import logging
 import signal
 import sys
@@ -29,6 +30,8 @@ from services.common.zenoh_config import BusConfig, BusError, open_session
 from services.telemetry import Telemetry
 
 log = logging.getLogger(__name__)
+STOP_DUMP_S = 10.0
+"""After a stop signal, a process still alive this long dumps every thread's stack to its log."""
 
 
 class Service(Protocol):
@@ -124,6 +127,30 @@ def parse_common(process: str, ns: argparse.Namespace) -> ServiceArgs:
 Factory = Callable[[ServiceArgs, zenoh.Session, Telemetry], Service]
 
 
+STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT)
+
+
+def _signals_off_the_loop(stopping: Callable[[int], None]) -> None:
+    """Take SIGTERM / SIGINT on a thread of their own, never on the loop's (main) thread.
+
+    A signal handled while the loop waits in ``SimpleQueue.get(timeout)`` can turn that wait
+    into one without end: CPython 3.11 recomputes the remaining timeout after the interruption
+    and a negative one means "forever" (an agent, stopped by the launcher, sat in its inbox's
+    wait until killed 15 s later; the stacks in its log showed it). So the stop signals are
+    blocked here, before any other thread starts (zenoh's and rerun's inherit the mask), and a
+    thread waits for them with ``sigwait``. The Python handlers stay installed for a thread that
+    started earlier without the mask: the kernel may hand the signal to it, and then Python runs
+    the handler on the main thread between bytecodes, without interrupting its wait.
+    """
+    signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
+
+    def wait() -> None:
+        while True:
+            stopping(signal.sigwait(STOP_SIGNALS))
+
+    threading.Thread(target=wait, name="stop-signals", daemon=True).start()
+
+
 def run_service(
     process: str | Callable[[argparse.Namespace], str],
     parser: argparse.ArgumentParser,
@@ -145,13 +172,21 @@ def run_service(
         log.error("%s", exc)
         return 2
     stop = threading.Event()
+    faulthandler.enable()  # a crash in native code (zenoh, rerun, pybullet) leaves its stacks too
 
-    def on_signal(signum: int, _frame: FrameType | None) -> None:
+    def stopping(signum: int) -> None:
         log.info("signal %s: stopping", signal.Signals(signum).name)
         stop.set()
+        # The launcher kills a child that has not exited 15 s after SIGTERM; should this one
+        # hang on its way out, every thread's stack is in its log by then.
+        faulthandler.dump_traceback_later(STOP_DUMP_S, exit=False)
+
+    def on_signal(signum: int, _frame: FrameType | None) -> None:
+        stopping(signum)
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
+    _signals_off_the_loop(stopping)
     args.run_dir.mkdir(parents=True, exist_ok=True)
     rrd = None if ns.no_rrd else args.run_dir / f"{name}.rrd"
     telemetry = Telemetry(
