@@ -130,7 +130,7 @@ Factory = Callable[[ServiceArgs, zenoh.Session, Telemetry], Service]
 STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT)
 
 
-def _signals_off_the_loop(stopping: Callable[[int], None]) -> None:
+def _signals_off_the_loop(stopping: Callable[[int], None]) -> Callable[[], None]:
     """Take SIGTERM / SIGINT on a thread of their own, never on the loop's (main) thread.
 
     A signal handled while the loop waits in ``SimpleQueue.get(timeout)`` can turn that wait
@@ -142,13 +142,29 @@ def _signals_off_the_loop(stopping: Callable[[int], None]) -> None:
     started earlier without the mask: the kernel may hand the signal to it, and then Python runs
     the handler on the main thread between bytecodes, without interrupting its wait.
     """
-    signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
+    done = threading.Event()
 
     def wait() -> None:
         while True:
-            stopping(signal.sigwait(STOP_SIGNALS))
+            signum = signal.sigwait(STOP_SIGNALS)
+            if done.is_set():
+                return
+            stopping(signum)
 
-    threading.Thread(target=wait, name="stop-signals", daemon=True).start()
+    waiter = threading.Thread(target=wait, name="stop-signals", daemon=True)
+    waiter.start()
+
+    def restore() -> None:
+        """Back as before (a service run in-process, e.g. by a test): the waiter ends, the
+        thread's mask is restored."""
+        done.set()
+        if waiter.ident is not None:
+            signal.pthread_kill(waiter.ident, signal.SIGTERM)  # to that thread: its sigwait
+        waiter.join(1.0)
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+
+    return restore
 
 
 def run_service(
@@ -186,29 +202,32 @@ def run_service(
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
-    _signals_off_the_loop(stopping)
-    args.run_dir.mkdir(parents=True, exist_ok=True)
-    rrd = None if ns.no_rrd else args.run_dir / f"{name}.rrd"
-    telemetry = Telemetry(
-        run_id=args.run_id, process=name, rrd_path=rrd, viewer_url=args.viewer_url
-    )
-    code = 0
+    restore_signals = _signals_off_the_loop(stopping)
     try:
-        with open_session(args.bus) as session:
-            service = factory(args, session, telemetry)
-            try:
-                service.start()
-                while not stop.is_set():
-                    if not service.step(0.05):
-                        break
-            finally:
-                service.close()
-    except BusError as exc:
-        log.error("%s", exc)
-        code = 2
-    except Exception:  # a crash must still flush telemetry and give a non-zero exit code
-        log.error("crashed:\n%s", traceback.format_exc())
-        code = 1
+        args.run_dir.mkdir(parents=True, exist_ok=True)
+        rrd = None if ns.no_rrd else args.run_dir / f"{name}.rrd"
+        telemetry = Telemetry(
+            run_id=args.run_id, process=name, rrd_path=rrd, viewer_url=args.viewer_url
+        )
+        code = 0
+        try:
+            with open_session(args.bus) as session:
+                service = factory(args, session, telemetry)
+                try:
+                    service.start()
+                    while not stop.is_set():
+                        if not service.step(0.05):
+                            break
+                finally:
+                    service.close()
+        except BusError as exc:
+            log.error("%s", exc)
+            code = 2
+        except Exception:  # a crash must still flush telemetry and give a non-zero exit code
+            log.error("crashed:\n%s", traceback.format_exc())
+            code = 1
+        finally:
+            telemetry.close()
+        return code
     finally:
-        telemetry.close()
-    return code
+        restore_signals()

@@ -685,6 +685,10 @@ def test_a_laikago_at_a_physics_rate_it_cannot_walk_at_fails_fast(tmp_path: Path
     finally:
         for sig, handler in handlers.items():
             signal.signal(sig, handler)
+    # The runner takes stop signals on a thread of its own while it runs; run in-process, it
+    # leaves this thread's signal mask as it found it and its waiter gone.
+    assert not {signal.SIGTERM, signal.SIGINT} & signal.pthread_sigmask(signal.SIG_BLOCK, [])
+    assert "stop-signals" not in {t.name for t in threading.enumerate()}
 
 
 def test_parser_has_the_mocap_options() -> None:
