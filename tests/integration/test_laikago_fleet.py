@@ -58,8 +58,12 @@ def test_one_laikago_follows_a_turn_and_stays_up(tmp_path: Path) -> None:
     assert m["sim_duration_s"] == pytest.approx(8.0, abs=0.05)
     dog = m["robots"]["dog"]
     assert dog["fell"] is False and "FAILURE" not in out
-    assert dog["pos_err_rms_m"] <= 0.05
-    assert dog["heading_err_rms_rad"] <= 0.1
+    # (a miss here was seen once in a full suite run and never again: say what the run said)
+    logs = "\n".join(
+        f"--- {p.name}\n" + p.read_text()[-1500:] for p in sorted(run_dir.glob("*.log"))
+    )
+    assert dog["pos_err_rms_m"] <= 0.05, (dog, m.get("deadline_misses"), logs)
+    assert dog["heading_err_rms_rad"] <= 0.1, (dog, logs)
     (turn,) = m["steering_events"]
     assert turn["kind"] == "turn" and turn["t_s"] == pytest.approx(3.0, abs=0.02)
     assert turn["settle_tol"] == {"laikago": {"pos_m": 0.05, "heading_rad": 0.1}}
