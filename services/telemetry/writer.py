@@ -8,8 +8,13 @@ Entity paths come from :mod:`conga.entities`.
 
 Hot-path calls (truth, measured pose, reference, errors, commands, gaps, scalars) append to
 per-entity column buffers; the buffers go out with `send_columns` when `sim_time` has advanced by
-`flush_period_s` (0.5 s), when a buffer holds `max_buffered_rows`, and on `flush()`/`close()`,
-spread over several frames (`max_sends_per_tick`) so no frame pays for all of them. Each
+`flush_period_s` (0.5 s), when a buffer holds `max_buffered_rows`, and on `flush()`/`close()`.
+A period's sends are spread over the first half of the next period, one group per frame (more
+only when there are more groups than frames in half a period; at most `max_sends_per_tick` sends
+in a frame), and each process's periods start at its own phase (`flush_phase_s`, by default a
+hash of the process name), so neither one process's frame nor one frame of the whole fleet pays
+for all of them: with every process flushing on the same frames, one realtime frame in 61 (0.5 s
+rounded up to whole 8.33 ms frames) missed its deadline for most robots at once. Each
 `send_columns` makes one Rerun chunk, whose fixed cost (≈ 0.1–0.6 ms of CPU here) dwarfs its rows:
 so a group of series that share their stamps is one entity holding several scalars per row
 (`robots/<id>/truth` holds x, y, theta, named by a static `SeriesLines`; the reader in
@@ -28,6 +33,7 @@ import math
 import os
 import pathlib
 import re
+import zlib
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Final, cast
@@ -209,6 +215,7 @@ class Telemetry:
         viewer_url: str | None = None,
         app_id: str = APP_ID,
         flush_period_s: float = 0.5,
+        flush_phase_s: float | None = None,
         visual_period_s: float = 0.1,
         max_buffered_rows: int = 256,
         max_sends_per_tick: int = 4,
@@ -227,6 +234,10 @@ class Telemetry:
                 f"flush_period_s={flush_period_s}, max_buffered_rows={max_buffered_rows} and "
                 f"max_sends_per_tick={max_sends_per_tick} must be positive, visual_period_s="
                 f"{visual_period_s} >= 0"
+            )
+        if flush_phase_s is not None and not 0.0 <= flush_phase_s < flush_period_s:
+            raise TelemetryError(
+                f"flush_phase_s={flush_phase_s} must be in [0, flush_period_s={flush_period_s})"
             )
         if trail_max_points < 2:
             raise TelemetryError(f"trail_max_points must be >= 2, got {trail_max_points}")
@@ -247,7 +258,16 @@ class Telemetry:
         self._trail_max = trail_max_points
         self._close_timeout_s = close_timeout_s
         self._now_ns: int | None = None
-        self._flushed_ns = 0
+        phase_ns = (
+            zlib.crc32(process.encode()) % self._flush_period_ns
+            if flush_phase_s is None
+            else round(flush_phase_s * 1e9)
+        )
+        # The first period ends at the phase (or a whole period in, for phase 0).
+        self._flushed_ns = phase_ns - self._flush_period_ns if phase_ns else 0
+        self._last_stamp_ns: int | None = None
+        self._dt_ns = self._flush_period_ns // 60
+        self._per_tick = 1
         self._groups: list[_Group] = []
         self._due: collections.deque[_Group] = collections.deque()
         self._robots: dict[str, _Robot] = {}
@@ -276,18 +296,33 @@ class Telemetry:
         stamp = int(stamp_ns)
         if stamp < 0:
             raise TelemetryError(f"stamp_ns must be >= 0, got {stamp}")
-        self._now_ns = stamp
-        if stamp - self._flushed_ns >= self._flush_period_ns or stamp < self._flushed_ns:
-            self._flushed_ns = stamp
+        last, self._now_ns = self._last_stamp_ns, stamp
+        self._last_stamp_ns = stamp
+        period = self._flush_period_ns
+        if last is not None and 0 < stamp - last < period:
+            self._dt_ns = stamp - last  # the frame interval, for spreading a period's sends
+        if stamp - self._flushed_ns >= period or stamp < self._flushed_ns:
+            # The schedule keeps its phase: periods end at phase + k * period.
+            behind = stamp - self._flushed_ns
+            self._flushed_ns = stamp - behind % period if 0 <= behind < 4 * period else stamp
             for group in self._groups:
                 if group.pending and not group.queued:
                     group.queued = True
                     self._due.append(group)
-        # Spread a period's sends over several ticks, so no control tick pays for all of them.
-        budget = self._sends_per_tick
-        while self._due and budget > 0:
-            group = self._due.popleft()
-            budget -= group.sends
+            # Groups per frame so that they all go out within half a period of frames.
+            frames = max(1, (period // 2) // self._dt_ns)
+            self._per_tick = max(1, -(-len(self._due) // frames))
+        if stamp == last:
+            return  # the same frame again: its share went out at its first set_time
+        # A few groups per frame (at most max_sends_per_tick sends, a group's sends together).
+        groups, sends = self._per_tick, 0
+        while self._due and groups > 0:
+            group = self._due[0]
+            if sends and sends + group.sends > self._sends_per_tick:
+                break
+            self._due.popleft()
+            groups -= 1
+            sends += group.sends
             self._send(group)
 
     def flush(self) -> None:

@@ -403,3 +403,74 @@ def test_shapes_and_blueprint() -> None:
     assert tm.default_blueprint(["r0", "r1", "r2"]) is not None
     with pytest.raises(entities.EntityError, match="robot id 'bad/id'"):
         tm.default_blueprint(["bad/id"])
+
+
+# --- when buffers go out: spread over frames, each process at its own phase ---------------------
+
+
+def _send_frames(tel: tm.Telemetry, robots: int, frames: int, dt_ns: int) -> list[tuple[int, int]]:
+    """(frame, rows sent) of every send while ``robots`` robots log a truth and a gap per frame."""
+    sent: list[tuple[int, int]] = []
+    k_now = [0]
+    real = tel._send
+
+    def spy(group: object) -> None:
+        sent.append((k_now[0], len(getattr(group, "rows"))))
+        real(group)  # type: ignore[arg-type]
+
+    tel._send = spy  # type: ignore[method-assign]
+    for k in range(frames):
+        k_now[0] = k
+        tel.set_time(k * dt_ns)
+        tel.set_time(k * dt_ns)  # a second call in the same frame sends nothing more
+        for i in range(robots):
+            tel.log_truth(f"r{i}", 0.01 * k, 0.0, 0.0)
+            tel.log_gap(f"r{i}", 1.0)
+    tel._send = real  # type: ignore[method-assign]  (close() flushes the rest: not counted)
+    return sent
+
+
+def test_a_period_goes_out_spread_over_half_a_period_of_frames(tmp_path: pathlib.Path) -> None:
+    dt_ns = 8_333_333  # 120 Hz: 0.5 s is 60 frames, so 30 to send a period's 16 groups in
+    tel = tm.Telemetry(run_id=RUN_ID, process="p", rrd_path=tmp_path / "p.rrd", flush_phase_s=0.0)
+    sent = _send_frames(tel, robots=8, frames=600, dt_ns=dt_ns)
+    tel.close()
+    per_frame = np.bincount([k for k, _ in sent], minlength=600)
+    assert per_frame.max() == 1  # one group a frame: 16 groups fit in 30 frames
+    # Nothing waits longer than a period and a half: every row sent but the last period's.
+    assert 8 * 2 * (600 - 90) <= sum(rows for _, rows in sent) < 8 * 2 * 600
+    # Every group of a period is out within half a period after it ended.
+    starts = np.nonzero(per_frame)[0]
+    periods = np.split(starts, np.nonzero(np.diff(starts) > 20)[0] + 1)
+    assert len(periods) >= 9
+    assert all(p[-1] - p[0] < 30 for p in periods)
+    # More groups than frames in half a period: several a frame (here 80 groups: 3 a frame
+    # wanted, 2 allowed by max_sends_per_tick = 4 sends: a truth is 3, a gap 1), done in time.
+    tel2 = tm.Telemetry(run_id=RUN_ID, process="q", rrd_path=tmp_path / "q.rrd", flush_phase_s=0.0)
+    sent2 = _send_frames(tel2, robots=40, frames=300, dt_ns=dt_ns)
+    tel2.close()
+    per_frame2 = np.bincount([k for k, _ in sent2], minlength=300)
+    assert per_frame2.max() == 2
+    starts2 = np.nonzero(per_frame2)[0]
+    periods2 = np.split(starts2, np.nonzero(np.diff(starts2) > 5)[0] + 1)
+    assert len(periods2) >= 4 and all(p[-1] - p[0] < 60 for p in periods2)
+
+
+def test_each_process_flushes_at_its_own_phase(tmp_path: pathlib.Path) -> None:
+    dt_ns = 8_333_333
+    first: dict[str, int] = {}
+    for name in ("mocap_sim", "coordinator", "robot_agent_tb0", "robot_agent_tb1"):
+        tel = tm.Telemetry(run_id=RUN_ID, process=name, rrd_path=tmp_path / f"{name}.rrd")
+        sent = _send_frames(tel, robots=1, frames=200, dt_ns=dt_ns)
+        tel.close()
+        first[name] = sent[0][0]
+        # The schedule keeps its phase: later periods start 60 or 61 frames apart.
+        starts = [k for i, (k, _) in enumerate(sent) if i == 0 or k - sent[i - 1][0] > 20]
+        assert all(59 <= b - a <= 61 for a, b in zip(starts, starts[1:], strict=False))
+    assert len(set(first.values())) == len(first)  # four processes, four different frames
+    assert all(0 <= k <= 61 for k in first.values())
+    fixed = tm.Telemetry(run_id=RUN_ID, process="x", rrd_path=tmp_path / "x.rrd", flush_phase_s=0.2)
+    assert _send_frames(fixed, robots=1, frames=100, dt_ns=dt_ns)[0][0] == 25  # first >= 0.2 s
+    fixed.close()
+    with pytest.raises(tm.TelemetryError, match="flush_phase_s"):
+        tm.Telemetry(run_id=RUN_ID, process="x", rrd_path=None, flush_phase_s=0.5)
