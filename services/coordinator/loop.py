@@ -6,6 +6,9 @@ the loop's own thread, where every put and every telemetry call happens too. Eac
 and strangers' streams are dropped and counted; a restarted source is followed again), computed
 at once, and answered with one References message; the path and roster follow when due, and a
 CoordinatorStatus (the fleet's clock and line for operators) ten times a second of frame time.
+Then, below the agents' priority (:class:`~services.common.yielding.Yielding`: they are still
+computing their commands for this frame), the frame's telemetry and the next frame's path work
+(:meth:`~conga.coordinator.CoordinatorCore.after_frame`).
 
 Start-up doubles as restart: before it subscribes to frames, ``start`` asks every agent for its
 state (:func:`services.common.agent_query.query_agents`, bounded by ``restore_timeout_s``). If an
@@ -41,6 +44,7 @@ from services.common.input_log import InputLog, path_for
 from services.common.mailbox import RateLimitedLog
 from services.common.receive import SMALL_MESSAGE_BYTES, decoding_callback
 from services.common.runner import ServiceArgs
+from services.common.yielding import Yielding
 from services.coordinator.status import StatusKeeper
 from services.telemetry import Telemetry
 from services.telemetry.fleet import log_frame_output
@@ -89,6 +93,7 @@ class CoordinatorLoop:
         self._problems = RateLimitedLog(log)
         self._frames = StreamOrder(FRAMES)
         self._status = StatusKeeper(core.cfg.status_period_s)
+        self._yielding = Yielding()
         self._declared: list[Any] = []
         self._references_pub: zenoh.Publisher | None = None
         self._path_pub: zenoh.Publisher | None = None
@@ -288,6 +293,12 @@ class CoordinatorLoop:
             compute_s=time.perf_counter() - started,
         )
         self._publish_status(frame)
+        # What is not for this frame runs below the agents still computing their commands for
+        # it: the telemetry, and the next frame's path work (a turn's re-plan, road ahead,
+        # pruning; the replay calls after_frame at the same point).
+        with self._yielding:
+            self._log_output(out)
+            self.core.after_frame()
 
     def _start_from(self, frame: Frame) -> bool:
         """A site's line starts from the robots' measured poses: once every robot has been seen
@@ -350,12 +361,16 @@ class CoordinatorLoop:
         if self._references_pub is not None:
             self._references_pub.put(out.references.encode())
         if out.path is not None:
-            self._publish_path(out.path, changed=out.path_changed)
+            self._publish_path(out.path, changed=False)  # the map's path: in _log_output
         if out.roster is not None:
             self._publish_roster(out.roster.encode())
+
+    def _log_output(self, out: FrameOutput) -> None:
         tm = self._telemetry
         tm.set_time(out.stamp_ns)
         log_frame_output(tm, out)
+        if out.path is not None and out.path_changed:
+            self._telemetry.log_path(out.path.samples_xy)
         for event in out.events:
             log.info("t=%.3f s %s: %s", out.stamp_ns * 1e-9, event.category, event.text)
 

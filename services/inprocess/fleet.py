@@ -102,6 +102,7 @@ def run(
                         tel.log_errors(rid, law_out.e1, law_out.e2, law_out.e3)
                     tel.log_command(rid, cmd.u_mps, cmd.omega_radps)
                     commands[rid] = (cmd.u_mps, cmd.omega_radps)
+                coordinator.after_frame()
             tel.set_time(stamp_ns)
             for rid, (x, y, th) in truths.items():
                 tel.log_truth(rid, x, y, th)

@@ -96,6 +96,7 @@ def replay_coordinator(
             fid = (f.source, f.epoch, f.frame)
             out.recorded[fid] = rec.references
             out.replayed[fid] = core.on_frame(f).references
+            core.after_frame()  # where the service calls it: right after the frame's output
             out.order.append(fid)
         else:
             raise ReplayError(f"a {type(rec).__name__} record in the coordinator's log")

@@ -206,6 +206,7 @@ def run(
             for key, value in zip(rec, row, strict=True):
                 rec[key][k, i] = value
             poses[i] = unicycle_step(poses[i], moving, cfg.dt_s)
+        coordinator.after_frame()
     return SimResult(
         robot_ids=ids,
         t_s=t_axis,

@@ -377,12 +377,7 @@ def test_path_kept_ahead_and_pruned_behind_over_60_s() -> None:
                     core.on_teleop(teleop(TeleopKind.TURN, turn, due_ns=round(t_s * 1e9))) is None
                 )
         out = step_on_references(core, k, dt_ns)
-        path, refs = core.path, by_id(out)
-        tail_s = min(min(out.s_measured_m.values()), min(r.s_m for r in refs.values()))
-        assert path.s_end_m - refs["tb0"].s_m >= 1.0
-        assert path.segments[0].s1_m > tail_s - 2.0  # nothing kept that ends 2 m behind the tail
-        assert path.s_start_m <= tail_s - 2.0 or path.s_start_m == 0.0  # ... nor more pruned
-        max_segments = max(max_segments, len(path.segments))
+        path, refs = core.path, by_id(out)  # the path this frame's references were computed on
         if out.path is not None:
             path_stamps.append(out.stamp_ns)
             path_ids.add(out.path.path_id)
@@ -390,6 +385,13 @@ def test_path_kept_ahead_and_pruned_behind_over_60_s() -> None:
             assert out.references.path_id == out.path.path_id
         if out.roster is not None:
             roster_stamps.append(out.stamp_ns)
+        core.after_frame()  # as the service does once the frame's references are out
+        path = core.path  # ... the path the next frame starts from
+        tail_s = min(min(out.s_measured_m.values()), min(r.s_m for r in refs.values()))
+        assert path.s_end_m - refs["tb0"].s_m >= 1.0
+        assert path.segments[0].s1_m > tail_s - 2.0  # nothing kept that ends 2 m behind the tail
+        assert path.s_start_m <= tail_s - 2.0 or path.s_start_m == 0.0  # ... nor more pruned
+        max_segments = max(max_segments, len(path.segments))
     lead_s = core.s_reference_m["tb0"]
     # Every robot stood on its reference, so the leader's reference ran at V_cmd all along (from
     # the first frame: there is no interval before it).
@@ -402,6 +404,44 @@ def test_path_kept_ahead_and_pruned_behind_over_60_s() -> None:
         assert len(stamps) >= 60
     # The line really turned: the leader heads 0.3 - 0.5 + 0.4 = 0.2 rad at the end.
     assert float(core.path.heading(lead_s)) == pytest.approx(0.2, abs=1e-6)
+
+
+def test_after_frame_does_the_next_frames_path_work_with_the_same_numbers() -> None:
+    """A turn due at the next frame is re-planned in after_frame (the gap after this frame's
+    references), road kept ahead and pruned there: the references of every frame are the same as
+    a core's that does it all at the start of each frame (no after_frame calls), and the path a
+    frame's references were computed on is the one announced with them."""
+    eager, lazy = new_core(), new_core()
+    dt_ns = 100_000_000
+    turns = {3.0: 0.4, 3.05: -0.2, 7.0: -0.6}  # the second one between two frames
+    replans = 0
+    for k in range(121):
+        for core in (eager, lazy):
+            for t_s, turn in turns.items():
+                if k == round((t_s - 1.0) * 1e9 / dt_ns):
+                    core.on_teleop(teleop(TeleopKind.TURN, turn, due_ns=round(t_s * 1e9)))
+        bodies = list(bodies_on_references(eager))  # the same frame for both
+        a = eager.on_frame(frame(k, bodies, dt_ns=dt_ns))
+        b = lazy.on_frame(frame(k, bodies, dt_ns=dt_ns))
+        assert a.references == b.references
+        assert applied(a) == applied(b)
+        assert a.references.path_id == eager.path_id
+        before = eager.path
+        eager.after_frame()
+        eager.after_frame()  # a second call before the next frame does nothing
+        if eager.path is not before:
+            replans += 1
+            assert eager.path_id == a.references.path_id  # announced with the next frame
+            # The path the references ran on is kept up to the leader's reference (a truncated
+            # segment's end is re-tabled: 1e-16 m).
+            s_lead = by_id(a)["tb0"].s_m
+            s = np.linspace(max(before.s_start_m, eager.path.s_start_m), s_lead, 50)
+            np.testing.assert_allclose(eager.path.position(s), before.position(s), atol=1e-12)
+    assert replans >= 3  # the three turns (3.05 s due between two frames: re-planned at 3.0 s)
+    assert eager.path_id == lazy.path_id
+    assert eager.s_reference_m == lazy.s_reference_m
+    heading = float(eager.path.heading(eager.s_reference_m["tb0"]))
+    assert heading == float(lazy.path.heading(lazy.s_reference_m["tb0"])) < -0.3  # it turned
 
 
 # --- drops -----------------------------------------------------------------------------------------

@@ -14,9 +14,18 @@ with its odometry for UWB-grade localisation, :mod:`.measured`); take over a res
 frame after a restart, :mod:`.restore`); membership (liveliness changes, pose timeout, stuck:
 :mod:`.roster`), a waiting robot behind the tail joins it; obstacles (a lost robot in the way:
 detour spliced in, or the robots behind capped: :mod:`.route`); propagate the references (or hold
-them under estop); joining robots that hold their place become followers; keep road ahead of the
-leader's reference; prune segments far behind the tail. Robots out of the line whose agent is
-alive get a ``hold`` reference at the pose where they left it, so they stay put.
+them under estop); joining robots that hold their place become followers. Robots out of the line
+whose agent is alive get a ``hold`` reference at the pose where they left it, so they stay put.
+
+Then, once the frame's references went out, :meth:`CoordinatorCore.after_frame` does the path
+work that is for the next frame, off this frame's deadline: apply the teleop commands due by the
+next frame (a turn's re-plan costs 3-4 ms, several frame deadlines of every robot at once when it
+was done before the references; it bends the path from the leader's reference of this frame,
+exactly where it would have bent it at the start of the next one); keep road ahead of the
+leader's reference (a straight extension, ~2 ms); prune segments far behind the tail. A caller
+that does not call it gets the same done at the start of the next :meth:`~CoordinatorCore.on_frame`
+(the same numbers, only later). A path changed there is announced with the next frame's output,
+whose references are the first computed on it.
 """
 
 from __future__ import annotations
@@ -230,8 +239,9 @@ class CoordinatorCore(RosterSteps, RouteSteps):
         if self._first_stamp_ns is None:
             self._first_stamp_ns = frame.stamp_ns
         self._frame = frame
+        if self._after_due:
+            self.after_frame()
         self._take_poses(frame, stamp_ns)
-        path_before = self._path
         for cmd in self._teleop.due(frame.stamp_ns):
             self._apply(cmd)
         self._meas.filter()
@@ -245,12 +255,13 @@ class CoordinatorCore(RosterSteps, RouteSteps):
         else:
             refs = self._propagate(dt_s, caps)
         self._settle_joining(refs)
-        self._keep_ahead()
-        self._prune()
-        if self._path is not path_before:
+        if self._path is not self._path_announced:
+            self._path_announced = self._path
             self._path_id += 1
             self._path_dirty = True
             self._events.append(events.text(events.PATH, self._describe_path()))
+        self._after_due = True
+        self._next_stamp_ns = frame.stamp_ns + round(dt_s * NS_PER_S)
         out_events, self._events = tuple(self._events), []
         path_changed, roster_changed = self._path_dirty, self._roster_dirty
         return FrameOutput(
@@ -271,6 +282,18 @@ class CoordinatorCore(RosterSteps, RouteSteps):
             v_cmd_mps=self.v_cmd_mps,
             v_line_mps=self.v_line_mps,
         )
+
+    def after_frame(self) -> None:
+        """The path work for the next frame (see the module docstring): teleop commands due by
+        the next frame, road ahead of the leader, pruning behind the tail. Call it once the
+        frame's output went out; a second call before the next frame does nothing."""
+        if not self._after_due:
+            return
+        self._after_due = False
+        for cmd in self._teleop.due(self._next_stamp_ns):
+            self._apply(cmd)
+        self._keep_ahead()
+        self._prune()
 
     def _fleet_clock(self, frame: Frame) -> int:
         """The frame's stamp on the core's own clock, which never runs backwards: a frame source

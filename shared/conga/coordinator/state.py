@@ -32,6 +32,9 @@ class CoreState:
         self.epoch = epoch
         self._path = path
         self._path_id = 0
+        self._path_announced = path  # the path the newest frame output was computed on
+        self._after_due = False  # after_frame() has work for the next frame
+        self._next_stamp_ns = 0  # the next frame's expected stamp (the newest one + its interval)
         self._path_out = outbox.PathOut(cfg.sample_step_m)
         self._known = frozenset(cfg.robot_ids)
         self._prop = EMPTY
