@@ -5,7 +5,7 @@ address, its host's; a client connects to that one endpoint and listens on nothi
 scouting and gossip off, and the client's connect behaviour (how long to wait for the router at
 start-up, and how fast to reconnect after losing it). In a secured site every link is TLS with
 mutual authentication (TLS 1.3, certificates of the site's CA), and the router carries the access
-control of :mod:`conga.acl`.
+control of :mod:`conga.acl`. Shared memory is off (:data:`SHARED_MEMORY`).
 """
 
 from __future__ import annotations
@@ -23,6 +23,13 @@ AGENT_LEASE_MS = 1_000
 """An agent's transport lease: the router drops a silent robot host (and its liveliness token: the
 line treats it as lost) after this long. Not the 500 ms of a one-host run: a lossy Wi-Fi link
 stalls TCP for a retransmission timeout or two (200 ms, then 400 ms) without being gone."""
+
+
+SHARED_MEMORY: dict[str, Any] = {"enabled": False}
+"""Zenoh's shared memory, off: its default (on, with ``transport_optimization`` moving any put of
+3 KiB or more into a 16 MiB pool mapped lazily) made the first larger path message page-fault the
+pool into the coordinator and the agents, a 10-17 ms stall in which every robot missed its frame
+(found with ``perf`` on a realtime run). The fleet's messages are small and cross hosts."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -56,8 +63,9 @@ def router_config(
         "connect": {"endpoints": []},
         "scouting": _scouting(),
     }
+    cfg["transport"] = {"shared_memory": dict(SHARED_MEMORY)}
     if tls is not None:
-        cfg["transport"] = {
+        cfg["transport"] |= {
             "link": {
                 "tls": {
                     "root_ca_certificate": tls.ca,
@@ -104,10 +112,11 @@ def client_config(
             "enable_mtls": True,
             "verify_name_on_connect": True,
         }
+    cfg["transport"] = {"shared_memory": dict(SHARED_MEMORY)}
     if lease_ms is not None:
-        cfg["transport"] = {"link": {"tx": {"lease": lease_ms}}}
+        cfg["transport"]["link"] = {"tx": {"lease": lease_ms}}
     if link:
-        cfg.setdefault("transport", {}).setdefault("link", {}).update(link)
+        cfg["transport"].setdefault("link", {}).update(link)
     return cfg
 
 

@@ -105,8 +105,10 @@ def test_router_config_listens_on_one_tls_endpoint_with_mutual_tls() -> None:
         zenoh_files.router_config(listen="tcp/10.0.0.1:7447", tls=TLS, access_control={})
     with pytest.raises(ValueError, match="access control"):
         zenoh_files.router_config(listen=ep, tls=TLS, access_control=None)
+    assert cfg["transport"]["shared_memory"] == {"enabled": False}
     open_cfg = zenoh_files.router_config(listen="tcp/10.0.0.1:7447", tls=None, access_control=None)
-    assert "transport" not in open_cfg and "access_control" not in open_cfg
+    assert open_cfg["transport"] == {"shared_memory": {"enabled": False}}
+    assert "access_control" not in open_cfg
 
 
 def test_client_config_connects_to_the_router_only() -> None:
@@ -122,8 +124,9 @@ def test_client_config_connects_to_the_router_only() -> None:
     assert link["tx"]["lease"] == 1000
     assert link["tls"]["enable_mtls"] is True and link["tls"]["verify_name_on_connect"] is True
     assert link["tls"]["connect_certificate"] == "/c/x.pem"
+    assert cfg["transport"]["shared_memory"] == {"enabled": False}
     plain = zenoh_files.client_config(connect="tcp/10.0.0.1:7447", tls=None)
-    assert "transport" not in plain
+    assert plain["transport"] == {"shared_memory": {"enabled": False}}
     with pytest.raises(ValueError, match="cannot connect"):
         zenoh_files.client_config(connect="tcp/10.0.0.1:7447", tls=TLS)
 
