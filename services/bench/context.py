@@ -30,7 +30,14 @@ def lockstep(duration_s: float, *, agent_args: Sequence[str] = (), **kw: Any) ->
     """Lockstep options; agents get a 1 s liveliness lease (the launcher gives them 500 ms) so an
     agent starved on a loaded machine is not declared lost in the middle of a measurement of
     something else (realtime runs keep the 500 ms and count such false losses; :mod:`.lease`
-    measures them under load)."""
+    measures them under load).
+
+    No observer peer unless the run is profiled (py-spy starts on the observer's first tick):
+    an observer is one more subscriber to frames, references and commands, so every publisher
+    writes one more link per message, which slowed the lockstep fleet by a third (1.30x against
+    2.0x real time measured the same hour). Speed and CPU per frame come from mocap_sim's own
+    ticking window then."""
+    kw.setdefault("observe", bool(kw.get("profile")))
     args = (LOCKSTEP_AGENT_LEASE, *agent_args)
     return options("lockstep", duration_s, agent_args=args, **kw)
 

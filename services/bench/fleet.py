@@ -249,9 +249,22 @@ class FleetResult:
     @property
     def window_ns(self) -> tuple[int, int]:
         """The ticking window less its first second (start-up transients): where CPU, rates and
-        intervals are measured."""
+        intervals are measured. Without an observer: mocap_sim's own window (frame 0 out to the
+        last frame out)."""
         t = self.tick_wall_ns
-        return (int(t[0]) + 1_000_000_000, int(t[-1])) if len(t) >= 2 else (0, 0)
+        if len(t) >= 2:
+            return int(t[0]) + 1_000_000_000, int(t[-1])
+        t0, span = self.mocap.get("first_tick_wall_ns", 0.0), self.mocap.get("ticking_s", 0.0)
+        if t0 > 0 and span > 1.0:
+            return int(t0) + 1_000_000_000, int(t0 + span * 1e9)
+        return 0, 0
+
+    @property
+    def tick_count(self) -> int:
+        """Frames in :attr:`ticking_s` (the observer's, else mocap_sim's)."""
+        if len(self.tick_wall_ns) >= 2:
+            return len(self.tick_wall_ns)
+        return int(self.mocap.get("ticks", 0)) if self.mocap.get("ticking_s", 0.0) > 0 else 0
 
     @property
     def fleet_cpu_pct(self) -> float:
@@ -270,10 +283,12 @@ class FleetResult:
 
     @property
     def ticking_s(self) -> float:
-        """Wall seconds from the first to the last Tick the observer saw."""
-        if len(self.tick_wall_ns) < 2:
-            return math.nan
-        return float(self.tick_wall_ns[-1] - self.tick_wall_ns[0]) * 1e-9
+        """Wall seconds from the first to the last Tick the observer saw; without an observer,
+        mocap_sim's own (frame 0 out to the last frame out, its monotonic clock)."""
+        if len(self.tick_wall_ns) >= 2:
+            return float(self.tick_wall_ns[-1] - self.tick_wall_ns[0]) * 1e-9
+        span = self.mocap.get("ticking_s", 0.0)
+        return span if span > 0 else math.nan
 
     @property
     def robots(self) -> int:

@@ -1,7 +1,8 @@
 """Benchmark 4: lockstep speed, simulated seconds per wall second (4 TurtleBot3s; mixed fleet).
 
-Wall time is the ticking window (first to last Tick at an observer peer), so process start-up and
-the report are not in it. CPU per tick is every fleet process's CPU over that window per tick.
+Wall time is the ticking window (mocap_sim's own: frame 0 out to the last frame out; no observer
+peer, see :func:`services.bench.context.lockstep`), so process start-up and the report are not in
+it. CPU per tick is every fleet process's CPU over that window (less its first second) per tick.
 """
 
 from __future__ import annotations
@@ -34,7 +35,7 @@ def mixed_run(ctx: Context) -> FleetResult:
 
 def per_tick_ms(result: FleetResult) -> tuple[float, float]:
     """(wall ms per tick, fleet CPU ms per tick) over the ticking window."""
-    ticks = len(result.tick_wall_ns)
+    ticks = result.tick_count
     if ticks < 2 or not math.isfinite(result.ticking_s):
         return math.nan, math.nan
     wall = 1e3 * result.ticking_s / (ticks - 1)

@@ -126,7 +126,7 @@ def _recording_mb_per_robot_minute(result: FleetResult) -> float:
 
 def _cpu_per_frame_us(result: FleetResult) -> float:
     """Fleet CPU (all its processes, /proc) per frame over the ticking window."""
-    ticks = len(result.tick_wall_ns)
+    ticks = result.tick_count
     if ticks < 2 or not math.isfinite(result.ticking_s):
         return math.nan
     wall_per_frame_us = 1e6 * result.ticking_s / (ticks - 1)

@@ -75,6 +75,10 @@ class MocapStats:
     latency_samples: int
     latency_p50_ms: float
     latency_p99_ms: float
+    first_tick_wall_ns: int = 0
+    """``time.time_ns()`` when frame 0 went out (0: not yet)."""
+    ticking_s: float = 0.0
+    """Wall seconds from frame 0 going out to the newest frame going out (monotonic clock)."""
 
     def summary(self) -> str:
         return (
@@ -84,7 +88,8 @@ class MocapStats:
             f"unknown_robot={self.unknown_robot_messages} replayed={self.replayed_commands} "
             f"faults={self.faults_applied} bad_faults={self.bad_faults} latency_ms "
             f"p50={self.latency_p50_ms:.2f} p99={self.latency_p99_ms:.2f} "
-            f"(n={self.latency_samples})"
+            f"(n={self.latency_samples}) ticking_s={self.ticking_s:.3f} "
+            f"first_tick_wall_ns={self.first_tick_wall_ns}"
         )
 
 
@@ -153,6 +158,8 @@ class MocapSimLoop:
         self._faults_applied = 0
         self._fault_events = 0  # received and decoded (counted on zenoh's thread)
         self._ticks = 0
+        self._first_tick_s = 0.0
+        self._first_tick_wall_ns = 0
         self._frames = 0
         self._overruns = 0
 
@@ -211,6 +218,8 @@ class MocapSimLoop:
             latency_samples=len(self._intake.latency_ms),
             latency_p50_ms=p50,
             latency_p99_ms=p99,
+            first_tick_wall_ns=self._first_tick_wall_ns,
+            ticking_s=self._tick_wall_s - self._first_tick_s if self._ticks else 0.0,
         )
 
     def inject_dropout(self, robot_id: str, until_s: float) -> None:
@@ -524,6 +533,7 @@ class MocapSimLoop:
             self._intake.published(frames[-1], live, time.time_ns())
         dt_s = self._dt_ns / NS_PER_S
         if k == 0:
+            self._first_tick_s, self._first_tick_wall_ns = now, time.time_ns()
             self._telemetry.log_event("clock", f"tick 0: agents {sorted(self._live)}")
             self._deadline_wall_s = now + dt_s
             return
