@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import os
 import pathlib
 import signal
@@ -415,7 +416,7 @@ def _send_frames(tel: tm.Telemetry, robots: int, frames: int, dt_ns: int) -> lis
     real = tel._send
 
     def spy(group: object) -> None:
-        sent.append((k_now[0], len(getattr(group, "rows"))))
+        sent.append((k_now[0], len(group.rows)))  # type: ignore[attr-defined]
         real(group)  # type: ignore[arg-type]
 
     tel._send = spy  # type: ignore[method-assign]
@@ -466,7 +467,7 @@ def test_each_process_flushes_at_its_own_phase(tmp_path: pathlib.Path) -> None:
         first[name] = sent[0][0]
         # The schedule keeps its phase: later periods start 60 or 61 frames apart.
         starts = [k for i, (k, _) in enumerate(sent) if i == 0 or k - sent[i - 1][0] > 20]
-        assert all(59 <= b - a <= 61 for a, b in zip(starts, starts[1:], strict=False))
+        assert all(59 <= b - a <= 61 for a, b in itertools.pairwise(starts))
     assert len(set(first.values())) == len(first)  # four processes, four different frames
     assert all(0 <= k <= 61 for k in first.values())
     fixed = tm.Telemetry(run_id=RUN_ID, process="x", rrd_path=tmp_path / "x.rrd", flush_phase_s=0.2)
