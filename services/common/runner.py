@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import faulthandler
+import gc
 import logging
 import signal
 import sys
@@ -215,6 +216,7 @@ def run_service(
                 service = factory(args, session, telemetry)
                 try:
                     service.start()
+                    _freeze_start_up()
                     while not stop.is_set():
                         if not service.step(0.05):
                             break
@@ -227,7 +229,19 @@ def run_service(
             log.error("crashed:\n%s", traceback.format_exc())
             code = 1
         finally:
+            gc.unfreeze()  # in-process (a test): its later objects are collected as before
             telemetry.close()
         return code
     finally:
         restore_signals()
+
+
+def _freeze_start_up() -> None:
+    """Everything alive once the service has started (modules, scipy, rerun, the scenario, the
+    cores' tables) moves to the collector's permanent generation: a full (generation 2)
+    collection then walks only what the loop made since, not every object of the imports. A full
+    collection of the coordinator took 46-58 ms in the middle of a realtime run (every robot
+    lost 4 frames' references at once); see the README's Performance section."""
+    gc.collect()
+    gc.freeze()
+    log.debug("%d objects frozen after start-up", gc.get_freeze_count())
