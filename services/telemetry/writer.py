@@ -258,13 +258,14 @@ class Telemetry:
         self._trail_max = trail_max_points
         self._close_timeout_s = close_timeout_s
         self._now_ns: int | None = None
-        phase_ns = (
+        self._phase_ns = (
             zlib.crc32(process.encode()) % self._flush_period_ns
             if flush_phase_s is None
             else round(flush_phase_s * 1e9)
         )
-        # The first period ends at the phase (or a whole period in, for phase 0).
-        self._flushed_ns = phase_ns - self._flush_period_ns if phase_ns else 0
+        # Periods end at phase + k * period on the stamps' own clock (a simulator's from 0, a
+        # mocap system's from its epoch): the first one at the phase.
+        self._flushed_ns = self._phase_ns - self._flush_period_ns
         self._last_stamp_ns: int | None = None
         self._dt_ns = self._flush_period_ns // 60
         self._per_tick = 1
@@ -302,9 +303,8 @@ class Telemetry:
         if last is not None and 0 < stamp - last < period:
             self._dt_ns = stamp - last  # the frame interval, for spreading a period's sends
         if stamp - self._flushed_ns >= period or stamp < self._flushed_ns:
-            # The schedule keeps its phase: periods end at phase + k * period.
-            behind = stamp - self._flushed_ns
-            self._flushed_ns = stamp - behind % period if 0 <= behind < 4 * period else stamp
+            # The newest period end at or before this stamp (a jump or a restart included).
+            self._flushed_ns = stamp - (stamp - self._phase_ns) % period
             for group in self._groups:
                 if group.pending and not group.queued:
                     group.queued = True

@@ -11,6 +11,7 @@ import subprocess
 import sys
 import textwrap
 import time
+import zlib
 from collections.abc import Iterator
 
 import numpy as np
@@ -409,7 +410,15 @@ def test_shapes_and_blueprint() -> None:
 # --- when buffers go out: spread over frames, each process at its own phase ---------------------
 
 
-def _send_frames(tel: tm.Telemetry, robots: int, frames: int, dt_ns: int) -> list[tuple[int, int]]:
+def _send_frames_from(
+    tel: tm.Telemetry, epoch_ns: int, frames: int, dt_ns: int
+) -> list[tuple[int, int]]:
+    return _send_frames(tel, robots=1, frames=frames, dt_ns=dt_ns, epoch_ns=epoch_ns)
+
+
+def _send_frames(
+    tel: tm.Telemetry, robots: int, frames: int, dt_ns: int, epoch_ns: int = 0
+) -> list[tuple[int, int]]:
     """(frame, rows sent) of every send while ``robots`` robots log a truth and a gap per frame."""
     sent: list[tuple[int, int]] = []
     k_now = [0]
@@ -422,8 +431,8 @@ def _send_frames(tel: tm.Telemetry, robots: int, frames: int, dt_ns: int) -> lis
     tel._send = spy  # type: ignore[method-assign]
     for k in range(frames):
         k_now[0] = k
-        tel.set_time(k * dt_ns)
-        tel.set_time(k * dt_ns)  # a second call in the same frame sends nothing more
+        tel.set_time(epoch_ns + k * dt_ns)
+        tel.set_time(epoch_ns + k * dt_ns)  # a second call in the same frame sends nothing more
         for i in range(robots):
             tel.log_truth(f"r{i}", 0.01 * k, 0.0, 0.0)
             tel.log_gap(f"r{i}", 1.0)
@@ -473,5 +482,16 @@ def test_each_process_flushes_at_its_own_phase(tmp_path: pathlib.Path) -> None:
     fixed = tm.Telemetry(run_id=RUN_ID, process="x", rrd_path=tmp_path / "x.rrd", flush_phase_s=0.2)
     assert _send_frames(fixed, robots=1, frames=100, dt_ns=dt_ns)[0][0] == 25  # first >= 0.2 s
     fixed.close()
+    # Stamps on a mocap system's clock (its epoch, not 0): the phase holds on that clock too.
+    for name in ("coordinator", "robot_agent_tb0"):
+        epoch = 1_765_632_000_123_456_789
+        tel = tm.Telemetry(run_id=RUN_ID, process=name, rrd_path=tmp_path / f"e{name}.rrd")
+        sent = _send_frames_from(tel, epoch, frames=200, dt_ns=dt_ns)
+        tel.close()
+        k0 = sent[0][0]
+        phase = zlib.crc32(name.encode()) % 500_000_000
+        assert (
+            epoch + k0 * dt_ns - phase
+        ) % 500_000_000 < dt_ns  # the first frame past a period end
     with pytest.raises(tm.TelemetryError, match="flush_phase_s"):
         tm.Telemetry(run_id=RUN_ID, process="x", rrd_path=None, flush_phase_s=0.5)
