@@ -5,8 +5,11 @@ coordinator above the agents, :mod:`services.priority`), so a frame flows down t
 being preempted by work behind it. A stage's own work that is *not* for this frame (the
 coordinator's next-frame path work and its telemetry, once the references are out) would then
 still run above every agent: a 3-4 ms re-plan at priority 11 held one of the two cores while the
-four agents shared the other, and every robot missed that frame. :class:`Yielding` runs such work
-as an ordinary thread (``SCHED_OTHER``), then puts the thread back where it was.
+four agents shared the other, and every robot missed that frame; an agent's own telemetry, at the
+agents' shared priority, ran before the next agent's command (``SCHED_FIFO`` does not time-slice
+equals). :class:`Yielding` runs such work at the lowest real-time priority (``SCHED_FIFO`` 1:
+below every stage, still above ordinary processes, so a busy machine's other work cannot hold a
+stage up for long), then puts the thread back where it was.
 
 Only a ``SCHED_FIFO`` thread changes anything (an ordinary one runs the block as it is). Lowering
 is always permitted; going back needs what raised the process in the first place (root,
@@ -22,10 +25,13 @@ import os
 from types import TracebackType
 
 log = logging.getLogger(__name__)
+YIELD_FIFO = 1
+"""The priority a ``SCHED_FIFO`` thread yields to (the stages run at 10 and above)."""
 
 
 class Yielding:
-    """``with yielding:`` runs the block as an ordinary thread if this thread is ``SCHED_FIFO``.
+    """``with yielding:`` runs the block at ``SCHED_FIFO`` :data:`YIELD_FIFO` if this thread is
+    ``SCHED_FIFO`` above it.
 
     One object per loop thread (Linux scheduling is per thread: ``0`` is the calling one)."""
 
@@ -42,7 +48,9 @@ class Yielding:
             if os.sched_getscheduler(0) != os.SCHED_FIFO:
                 return self
             saved = os.sched_getparam(0)
-            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+            if saved.sched_priority <= YIELD_FIFO:
+                return self
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(YIELD_FIFO))
         except OSError:
             return self
         self._saved = saved

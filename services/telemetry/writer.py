@@ -267,6 +267,7 @@ class Telemetry:
         # mocap system's from its epoch): the first one at the phase.
         self._flushed_ns = self._phase_ns - self._flush_period_ns
         self._last_stamp_ns: int | None = None
+        self._shared_ns: int | None = None  # the stamp whose share of sends went out
         self._dt_ns = self._flush_period_ns // 60
         self._per_tick = 1
         self._groups: list[_Group] = []
@@ -292,8 +293,12 @@ class Telemetry:
 
     # time and flushing
 
-    def set_time(self, stamp_ns: int) -> None:
-        """Set `sim_time` for what follows; a negative stamp is rejected (rerun needs >= 0)."""
+    def set_time(self, stamp_ns: int, *, send: bool = True) -> None:
+        """Set `sim_time` for what follows; a negative stamp is rejected (rerun needs >= 0).
+
+        The first call for a new stamp also sends this frame's share of buffered groups; with
+        ``send=False`` that waits for a later call for the same stamp (a process that must set
+        the time before its frame's messages go out, and sends the share after them)."""
         stamp = int(stamp_ns)
         if stamp < 0:
             raise TelemetryError(f"stamp_ns must be >= 0, got {stamp}")
@@ -312,8 +317,9 @@ class Telemetry:
             # Groups per frame so that they all go out within half a period of frames.
             frames = max(1, (period // 2) // self._dt_ns)
             self._per_tick = max(1, -(-len(self._due) // frames))
-        if stamp == last:
-            return  # the same frame again: its share went out at its first set_time
+        if not send or stamp == self._shared_ns:
+            return  # this frame's share goes (or went) out at another call for its stamp
+        self._shared_ns = stamp
         # A few groups per frame (at most max_sends_per_tick sends, a group's sends together).
         groups, sends = self._per_tick, 0
         while self._due and groups > 0:

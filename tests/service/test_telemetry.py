@@ -495,3 +495,29 @@ def test_each_process_flushes_at_its_own_phase(tmp_path: pathlib.Path) -> None:
         ) % 500_000_000 < dt_ns  # the first frame past a period end
     with pytest.raises(tm.TelemetryError, match="flush_phase_s"):
         tm.Telemetry(run_id=RUN_ID, process="x", rrd_path=None, flush_phase_s=0.5)
+
+
+def test_a_frames_share_can_wait_until_its_messages_are_out(tmp_path: pathlib.Path) -> None:
+    """mocap_sim sets the time before it publishes a frame and sends the recording after."""
+    tel = tm.Telemetry(run_id=RUN_ID, process="m", rrd_path=tmp_path / "m.rrd", flush_phase_s=0.0)
+    sends: list[int] = []
+    real = tel._send
+
+    def spy(group: object) -> None:
+        sends.append(k)
+        real(group)  # type: ignore[arg-type]
+
+    tel._send = spy  # type: ignore[method-assign]
+    dt_ns = 8_333_333
+    at_first: list[int] = []
+    for k in range(130):
+        tel.set_time(k * dt_ns, send=False)
+        at_first.append(len(sends))
+        tel.log_truth("r0", 0.01 * k, 0.0, 0.0)
+        tel.set_time(k * dt_ns)  # the frame's share goes now
+        tel.set_time(k * dt_ns)  # ... once
+    tel._send = real  # type: ignore[method-assign]
+    tel.close()
+    # One group (r0's truth) per period: the first frames at or after 0.5 s and 1.0 s.
+    assert sends == [61, 121]
+    assert at_first[61] == 0 and at_first[62] == 1  # nothing went out at the send=False call

@@ -1,4 +1,5 @@
-"""services.common.yielding: work after a deadline runs as an ordinary thread, then goes back."""
+"""services.common.yielding: work after a deadline runs at the lowest real-time priority, then goes
+back."""
 
 from __future__ import annotations
 
@@ -63,7 +64,7 @@ def test_a_fifo_thread_yields_in_the_block_and_goes_back_even_on_an_error() -> N
         return seen
 
     assert _in_thread(body) == [
-        (os.SCHED_OTHER, 0),
+        (os.SCHED_FIFO, 1),
         (os.SCHED_FIFO, 7),
         (os.SCHED_FIFO, 7),
         (2, 1),
@@ -76,8 +77,8 @@ def test_refused_to_go_back_it_stays_ordinary_says_so_and_stops_yielding(
     calls: list[int] = []
 
     def fake_set(pid: int, policy: int, param: os.sched_param) -> None:
-        calls.append(policy)
-        if policy == os.SCHED_FIFO:
+        calls.append(param.sched_priority)
+        if param.sched_priority > 1:
             raise PermissionError("not permitted")
 
     monkeypatch.setattr(os, "sched_getscheduler", lambda pid: os.SCHED_FIFO)
@@ -86,8 +87,8 @@ def test_refused_to_go_back_it_stays_ordinary_says_so_and_stops_yielding(
     y = Yielding()
     with y:
         pass
-    assert calls == [os.SCHED_OTHER, os.SCHED_FIFO] and not y.enabled
+    assert calls == [1, 11] and not y.enabled
     assert "could not return to SCHED_FIFO 11" in caplog.text
     with y:
         pass
-    assert calls == [os.SCHED_OTHER, os.SCHED_FIFO]  # no more yielding
+    assert calls == [1, 11]  # no more yielding
