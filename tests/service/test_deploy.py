@@ -144,7 +144,8 @@ def test_an_insecure_site_is_plain_tcp_and_says_so(tmp_path: Path) -> None:
     assert conga(["deploy", str(site), "--out", str(out), "--certs", str(tmp_path / "none")]) == 0
     router = _json5(out / "router.json5")
     assert router["listen"]["endpoints"] == ["tcp/10.0.0.1:7447"]
-    assert "access_control" not in router and "transport" not in router
+    assert "access_control" not in router
+    assert router["transport"] == {"shared_memory": {"enabled": False}}  # no TLS, no link block
     assert _json5(out / "teleop.json5")["connect"]["endpoints"] == ["tcp/10.0.0.1:7447"]
     assert (out / "README.md").read_text().splitlines()[2].startswith("> **WARNING")
 
