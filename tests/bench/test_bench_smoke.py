@@ -3,6 +3,7 @@ not asserted: timings belong in the tables, not in tests); the bench's pure help
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -240,3 +241,28 @@ def test_a_line_holds_with_few_misses_and_small_gaps_and_one_robot_has_no_gap() 
     assert scale.holds(_result(4, 39, 4.0))
     assert not scale.holds(_result(4, 39, 6.0))  # a gap 6 cm off
     assert not scale.holds(_result(4, 39, None))  # followers but no gap figures: unknown
+
+
+def test_without_an_observer_speed_and_window_come_from_mocap_sims_summary(tmp_path: Path) -> None:
+    line = (
+        "2026-12-17 19:00:00,000 mocap_sim INFO services.mocap_sim.loop: finished at t=20.008 s: "
+        "ticks=2401 frames=2401 lost_commands=0 late_commands=0 deadline_misses=0 overruns=0 "
+        "garbage=0 unknown_robot=0 replayed=0 faults=0 bad_faults=0 latency_ms p50=2.01 p99=4.87 "
+        "(n=9604) ticking_s=8.004 first_tick_wall_ns=1797531873712773785"
+    )
+    (tmp_path / "mocap_sim.log").write_text(line + "\n")
+    mocap = fleet._mocap_summary(tmp_path / "mocap_sim.log")
+    assert mocap["ticking_s"] == 8.004 and mocap["ticks"] == 2401 and mocap["n"] == 9604
+    result = fleet.FleetResult(
+        name="no-observer", run_dir=tmp_path, returncode=0, wall_s=12.0, load_before="",
+        metrics={"robots": {"tb0": {}}}, mocap=mocap, latency_ms=np.zeros(0),
+        tick_wall_ns=np.zeros(0, dtype=np.int64),
+    )  # fmt: skip
+    assert result.ok and result.speed == pytest.approx(20.008 / 8.004)
+    assert result.tick_count == 2401
+    t0 = 1797531873712773785
+    lo, hi = result.window_ns
+    assert abs(lo - (t0 + 1_000_000_000)) < 1_000 and abs(hi - (t0 + 8_004_000_000)) < 1_000
+    # With an observer its ticks decide, as before.
+    seen = dataclasses.replace(result, tick_wall_ns=np.array([0, 5_000_000_000], dtype=np.int64))
+    assert seen.ticking_s == 5.0 and seen.tick_count == 2
