@@ -214,9 +214,9 @@ def run_service(
         try:
             with open_session(args.bus) as session:
                 service = factory(args, session, telemetry)
+                _freeze_start_up()  # before start(): nobody counts on this process yet
                 try:
                     service.start()
-                    _freeze_start_up()
                     while not stop.is_set():
                         if not service.step(0.05):
                             break
@@ -237,11 +237,14 @@ def run_service(
 
 
 def _freeze_start_up() -> None:
-    """Everything alive once the service has started (modules, scipy, rerun, the scenario, the
-    cores' tables) moves to the collector's permanent generation: a full (generation 2)
-    collection then walks only what the loop made since, not every object of the imports. A full
-    collection of the coordinator took 46-58 ms in the middle of a realtime run (every robot
-    lost 4 frames' references at once); see the README's Performance section."""
+    """Everything alive once the service is built (modules, scipy, rerun, the scenario, the
+    cores) moves to the collector's permanent generation: a full (generation 2) collection then
+    walks only what the loop made since, not every object of the imports. A full collection of
+    the coordinator took 46-58 ms in the middle of a realtime run (every robot lost 4 frames'
+    references at once); see the README's Performance section. Done before ``start()``, which
+    declares the process's liveliness: the one collection here (0.1-0.3 s on a loaded machine)
+    must not stall a fleet that already counts on this process (after ``start()`` it set off
+    the other agents' watchdogs in lockstep runs)."""
     gc.collect()
     gc.freeze()
     log.debug("%d objects frozen after start-up", gc.get_freeze_count())
