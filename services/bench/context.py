@@ -34,9 +34,9 @@ def lockstep(duration_s: float, *, agent_args: Sequence[str] = (), **kw: Any) ->
 
     No observer peer unless the run is profiled (py-spy starts on the observer's first tick):
     an observer is one more subscriber to frames, references and commands, so every publisher
-    writes one more link per message, which slowed the lockstep fleet by a third (1.30x against
-    2.0x real time measured the same hour). Speed and CPU per frame come from mocap_sim's own
-    ticking window then."""
+    writes one more link per message, work that is the benchmark's and not the fleet's. Speed
+    and CPU per frame come from mocap_sim's own ticking window then. (Measured after the change,
+    the lockstep rows barely moved: 1.19x with the observer at 16:00, 1.21-1.28x without it.)"""
     kw.setdefault("observe", bool(kw.get("profile")))
     args = (LOCKSTEP_AGENT_LEASE, *agent_args)
     return options("lockstep", duration_s, agent_args=args, **kw)
