@@ -242,9 +242,8 @@ def _freeze_start_up() -> None:
     walks only what the loop made since, not every object of the imports. A full collection of
     the coordinator took 46-58 ms in the middle of a realtime run (every robot lost 4 frames'
     references at once); see the README's Performance section. Done before ``start()``, which
-    declares the process's liveliness: the one collection here (0.1-0.3 s on a loaded machine)
-    must not stall a fleet that already counts on this process (after ``start()`` it set off
-    the other agents' watchdogs in lockstep runs)."""
+    declares the process's liveliness: the one collection here (up to 60 ms measured; more on a
+    loaded machine) must not stall a fleet that already counts on this process."""
     gc.collect()
     gc.freeze()
-    log.debug("%d objects frozen after start-up", gc.get_freeze_count())
+    log.debug("%d objects frozen before start", gc.get_freeze_count())

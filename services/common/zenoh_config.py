@@ -16,6 +16,8 @@ from pathlib import Path
 
 import zenoh
 
+from conga.zenoh_files import SHARED_MEMORY
+
 DEPLOY_DIR = Path(__file__).resolve().parents[2] / "deploy" / "zenoh"
 LOOPBACK = "127.0.0.1"
 MODES = ("peer", "router", "client")
@@ -100,7 +102,7 @@ class BusConfig:
         if self.mode is not None or self.config_file is None:
             config.insert_json5("mode", json.dumps(self.effective_mode))
         config.insert_json5("scouting/multicast/enabled", "false")
-        config.insert_json5("transport/shared_memory/enabled", "false")  # zenoh_files.SHARED_MEMORY
+        config.insert_json5("transport/shared_memory", json.dumps(SHARED_MEMORY))
         own = self.config_file is None and self.effective_mode != "client"
         if own or self.listen:  # a client of ours listens on nothing, a host file decides itself
             config.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
@@ -132,7 +134,7 @@ def open_client_session(endpoint: str) -> zenoh.Session:
     config.insert_json5("mode", json.dumps("client"))
     config.insert_json5("connect/endpoints", json.dumps([endpoint]))
     config.insert_json5("scouting/multicast/enabled", "false")
-    config.insert_json5("transport/shared_memory/enabled", "false")
+    config.insert_json5("transport/shared_memory", json.dumps(SHARED_MEMORY))
     try:
         return zenoh.open(config)
     except zenoh.ZError as exc:

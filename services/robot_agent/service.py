@@ -488,10 +488,10 @@ class AgentService:
             frame_wall_ns=wall_ns,
         )  # fmt: skip
         sent = self._send(cmd, status, tag)
-        self._done, self._last_tag = fid, tag
         if input_log is not None:
             input_log.add(_frame_record(stamp_ns, measured, held_r, by_core, sent,
                                         self.coordinator_alive is not False))  # fmt: skip
+        self._done, self._last_tag = fid, tag
         self._record(stamp_ns, sent, status, out)
 
     def _in_bounds(self, body: BodyPose | None) -> BodyPose | None:

@@ -28,8 +28,8 @@ stalls TCP for a retransmission timeout or two (200 ms, then 400 ms) without bei
 SHARED_MEMORY: dict[str, Any] = {"enabled": False}
 """Zenoh's shared memory, off: its default (on, with ``transport_optimization`` moving any put of
 3 KiB or more into a 16 MiB pool mapped lazily) made the first larger path message page-fault the
-pool into the coordinator and the agents, a 10-17 ms stall in which every robot missed its frame
-(found with ``perf`` on a realtime run). The fleet's messages are small and cross hosts."""
+pool into the coordinator (a new ``app-1`` thread in ``shmem_fault``, ``perf`` on a realtime run),
+a 10-17 ms stall in which every robot missed its frame. The fleet's messages are small and cross hosts."""
 
 
 @dataclass(frozen=True, kw_only=True)
