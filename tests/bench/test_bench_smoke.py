@@ -10,6 +10,7 @@ import os
 import signal
 import subprocess
 import sys
+import time
 import tomllib
 from pathlib import Path
 
@@ -176,12 +177,26 @@ def test_a_stall_fault_reaches_mocap_sim_as_a_timed_stall() -> None:
         fault_events.parse(event, {"tb0"})
 
 
+def _cpu_ticks(pid: int) -> tuple[str, int]:
+    """(state, utime + stime in clock ticks) of a live process, from /proc/<pid>/stat."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return fields[0], int(fields[11]) + int(fields[12])
+
+
 def test_hogs_burn_cpu_while_held_and_are_reaped_after() -> None:
     with lease.hogs(2) as pids:
         assert len(pids) == 2
+        # A hog just started may still be loading Python (state D on a busy disk); what counts is
+        # that each one is alive and burns CPU while the block holds. Waits for progress, not a time.
+        enough = os.sysconf("SC_CLK_TCK") // 5  # 0.2 s of CPU
         for pid in pids:
-            stat = Path(f"/proc/{pid}/stat").read_text()
-            assert stat.rsplit(")", 1)[1].split()[0] in ("R", "S")  # alive
+            deadline = time.monotonic() + 60.0
+            state, ticks = _cpu_ticks(pid)
+            while ticks < enough and time.monotonic() < deadline:
+                assert state not in ("Z", "X"), f"hog {pid} died (state {state})"
+                time.sleep(0.05)
+                state, ticks = _cpu_ticks(pid)
+            assert ticks >= enough, f"hog {pid} burnt only {ticks} ticks of CPU in 60 s"
     for pid in pids:
         with pytest.raises(ProcessLookupError):
             os.kill(pid, 0)  # killed and reaped: the pid is gone
