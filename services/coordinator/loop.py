@@ -6,7 +6,8 @@ the loop's own thread, where every put and every telemetry call happens too. Eac
 and strangers' streams are dropped and counted; a restarted source is followed again), computed
 at once, and answered with one References message; the path and roster follow when due, and a
 CoordinatorStatus (the fleet's clock and line for operators) ten times a second of frame time.
-Then, once the references are out, the frame's telemetry and the next frame's path work
+Then, below the agents' priority (:class:`~services.common.yielding.Yielding`: they are still
+computing their commands for this frame), the frame's telemetry and the next frame's path work
 (:meth:`~conga.coordinator.CoordinatorCore.after_frame`).
 
 Start-up doubles as restart: before it subscribes to frames, ``start`` asks every agent for its
@@ -43,6 +44,7 @@ from services.common.input_log import InputLog, path_for
 from services.common.mailbox import RateLimitedLog
 from services.common.receive import SMALL_MESSAGE_BYTES, decoding_callback
 from services.common.runner import ServiceArgs
+from services.common.yielding import Yielding
 from services.coordinator.status import StatusKeeper
 from services.telemetry import Telemetry
 from services.telemetry.fleet import log_frame_output
@@ -91,6 +93,7 @@ class CoordinatorLoop:
         self._problems = RateLimitedLog(log)
         self._frames = StreamOrder(FRAMES)
         self._status = StatusKeeper(core.cfg.status_period_s)
+        self._yielding = Yielding()
         self._declared: list[Any] = []
         self._references_pub: zenoh.Publisher | None = None
         self._path_pub: zenoh.Publisher | None = None
@@ -290,11 +293,12 @@ class CoordinatorLoop:
             compute_s=time.perf_counter() - started,
         )
         self._publish_status(frame)
-        # What is not for this frame comes after everything that is: the telemetry, and the next
-        # frame's path work (a turn's re-plan, road ahead, pruning; the replay calls after_frame
-        # at the same point).
-        self._log_output(out)
-        self.core.after_frame()
+        # What is not for this frame runs below the agents still computing their commands for
+        # it: the telemetry, and the next frame's path work (a turn's re-plan, road ahead,
+        # pruning; the replay calls after_frame at the same point).
+        with self._yielding:
+            self._log_output(out)
+            self.core.after_frame()
 
     def _start_from(self, frame: Frame) -> bool:
         """A site's line starts from the robots' measured poses: once every robot has been seen

@@ -37,6 +37,7 @@ from conga.scenario import CLOCKS, Scenario
 from services.common.inbox import Inbox
 from services.common.mailbox import RateLimitedLog
 from services.common.receive import SMALL_MESSAGE_BYTES, decoding_callback
+from services.common.yielding import Yielding
 from services.mocap_sim import fault_events
 from services.mocap_sim.commands import Arrived, CommandIntake
 from services.mocap_sim.config import MocapSimConfig
@@ -137,6 +138,7 @@ class MocapSimLoop:
         self._coordinator_alive = False
         self._fault_queue: list[FaultEvent] = []
         self._problems = RateLimitedLog(log)
+        self._yielding = Yielding()
         self._intake = CommandIntake(self._ids, self._problems)
         self._plant: Plant | None = None
         self._declared: list[zenoh.Subscriber[None]] = []
@@ -484,14 +486,15 @@ class MocapSimLoop:
             else:
                 self._frames_pub.put(frame.encode())
         self._mark_published(k, frames)
-        # The recording once the frame is out (its share of sends too).
-        tel.set_time(stamp_ns)
-        for frame in frames:
-            for body in frame.bodies:
-                if body.valid:
-                    tel.log_measured_pose(body.robot_id, body.x_m, body.y_m, body.theta_rad)
-        for rid, (x, y, theta) in truths.items():
-            tel.log_truth(rid, x, y, theta)
+        # The recording waits for the stages below (services.common.yielding): the frame is out.
+        with self._yielding:
+            tel.set_time(stamp_ns)
+            for frame in frames:
+                for body in frame.bodies:
+                    if body.valid:
+                        tel.log_measured_pose(body.robot_id, body.x_m, body.y_m, body.theta_rad)
+            for rid, (x, y, theta) in truths.items():
+                tel.log_truth(rid, x, y, theta)
 
     def _apply_faults(self, stamp_ns: int) -> None:
         """Schedule the FaultEvents that came in; start those due at this tick."""

@@ -63,6 +63,7 @@ from services.common.inbox import Inbox
 from services.common.input_log import InputLog
 from services.common.mailbox import RateLimitedLog
 from services.common.receive import SMALL_MESSAGE_BYTES, decoding_callback
+from services.common.yielding import Yielding
 from services.robot_agent.config import ServiceConfig
 from services.robot_agent.drivers import NO_FRAME, CommandTag, Driver
 from services.robot_agent.inputs import AgentInputs, HeldFrame, HeldReferences
@@ -109,6 +110,7 @@ class AgentService:
         self._input_log = input_log
         """Every call into the core, for ``conga replay --out`` (:mod:`conga.input_record`)."""
         self.problems = problems or RateLimitedLog(log)
+        self._yielding = Yielding()
         self.inputs = AgentInputs(cfg.robot_id)
         self._cfg = cfg
         self._fleet = fleet
@@ -488,11 +490,14 @@ class AgentService:
             frame_wall_ns=wall_ns,
         )  # fmt: skip
         sent = self._send(cmd, status, tag)
-        if input_log is not None:
-            input_log.add(_frame_record(stamp_ns, measured, held_r, by_core, sent,
-                                        self.coordinator_alive is not False))  # fmt: skip
         self._done, self._last_tag = fid, tag
-        self._record(stamp_ns, sent, status, out)
+        # The command is out: the rest (input log, telemetry, status) waits for the other
+        # agents' commands (services.common.yielding; equals at SCHED_FIFO do not time-slice).
+        with self._yielding:
+            if input_log is not None:
+                input_log.add(_frame_record(stamp_ns, measured, held_r, by_core, sent,
+                                            self.coordinator_alive is not False))  # fmt: skip
+            self._record(stamp_ns, sent, status, out)
 
     def _in_bounds(self, body: BodyPose | None) -> BodyPose | None:
         if body is None or not body.valid:
