@@ -371,10 +371,12 @@ class AgentService:
         done = self._done
         if held_f is None:
             # Frames not subscribed: the references (in order, per :mod:`conga.freshness`) are
-            # the clock; each new one is a frame to answer.
-            if held_r is None or _rid(held_r) == done:
+            # the clock; each new one is a frame to answer, unless a frame after it already was
+            # (late references that come just after the frames were let go).
+            if held_r is None:
                 return None
-            return (_rid(held_r), held_r.wall_s, held_r.references.frame_sent_ns)
+            best = (_rid(held_r), held_r.wall_s, held_r.references.frame_sent_ns)
+            return None if _answered(best[0], done) else best
         f = held_f.frame
         best = ((f.source, f.epoch, f.frame), held_f.wall_s, f.sent_ns)
         if held_r is not None:
@@ -386,11 +388,7 @@ class AgentService:
             ahead = rid[2] - best[0][2]
             if rid[:2] == best[0][:2] and 0 < ahead <= _REFERENCES_AHEAD:
                 best = (rid, held_r.wall_s, held_r.references.frame_sent_ns)
-        if best[0] == done:
-            return None
-        if done is not None and best[0][:2] == done[:2] and best[0][2] < done[2]:
-            return None
-        return best
+        return None if _answered(best[0], done) else best
 
     def _go_without_references(
         self, held_f: HeldFrame | None, held_r: HeldReferences | None, frame_wall_s: float
@@ -660,3 +658,12 @@ def _frame_record(
 def _rid(held: HeldReferences) -> FrameId:
     r = held.references
     return (r.frame_source, r.frame_epoch, r.frame)
+
+
+def _answered(fid: FrameId, done: FrameId | None) -> bool:
+    """Whether frame ``fid`` was answered already, or a later frame of its stream was (frames are
+    answered in order: a command for an older frame would be dropped by the base as old, and
+    would have driven it with older information)."""
+    if done is None:
+        return False
+    return fid == done or (fid[:2] == done[:2] and fid[2] < done[2])

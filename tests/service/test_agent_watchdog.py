@@ -602,6 +602,39 @@ def test_a_frame_behind_the_answered_references_is_not_waited_on(rigs: Any) -> N
     assert all(rig.answered()[k] == 1 for k in range(1, 30))
 
 
+def test_late_references_after_the_frames_are_let_go_do_not_answer_an_older_frame(
+    rigs: Any,
+) -> None:
+    """Seen in a suite run (a 60 Hz line across hosts): two frames came close together while
+    their references were late, the newer one was answered from the frame, the frames' linger
+    ended, and then the late references came. They must not answer their (older) frames again:
+    the base drops a command for an older frame as old, and a second answer to the same frame
+    is a second command for it. Frames are answered in order, once."""
+    rig = rigs()
+    k = 0
+    while rig.service._frames_until_s - rig.wall.now_s > DT_S:  # the start-up linger runs out
+        rig.frame(k)
+        k += 1
+    assert frames_subscribed(rig)
+    rig.put(frame_msg(k))
+    rig.step()
+    rig.put(frame_msg(k + 1))  # a late tick: two frames at once, neither has references yet
+    rig.step()
+    rig.advance(rig.cfg.reference_wait_s + LOOP_S)
+    assert (rig.answered()[k], rig.answered()[k + 1]) == (0, 1)  # the newest, from the frame
+    assert not frames_subscribed(rig)  # the linger is over: references are the clock again
+    rig.put(refs_msg(k))
+    rig.step()
+    rig.put(refs_msg(k + 1))
+    rig.step()
+    assert (rig.answered()[k], rig.answered()[k + 1]) == (0, 1)
+    rig.advance(DT_S - REFS_AFTER_S)
+    rig.frame(k + 2)  # not received (nobody listens); its references are the clock
+    assert rig.answered()[k + 2] == 1
+    frames = [s.tag.frame for s in rig.answers]
+    assert frames == sorted(frames) and len(frames) == len(set(frames))
+
+
 def test_late_references_bring_the_frames_back_and_frames_are_answered_again(rigs: Any) -> None:
     """References stop (coordinator alive, but late): within LATE_PERIODS frame periods the
     frames are subscribed again, and the next frames are answered from the newest references (the
