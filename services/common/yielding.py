@@ -16,6 +16,12 @@ is always permitted; going back needs what raised the process in the first place
 ``CAP_SYS_NICE`` or ``RLIMIT_RTPRIO``, inherited from the launcher). If going back is refused the
 thread stays ordinary, says so once, and stops yielding: a control loop never ends up below its
 own telemetry for good without a word.
+
+The GIL: while the yielded block runs it holds the GIL at priority 1, so the process's own Zenoh
+receive threads (still at the stage's priority) wait for it when a message comes, i.e. until the
+higher stages are idle. That is the intended order (this process has nothing for the current
+frame left to do), and it is bounded: those stages go idle once their frame's work is done, and
+one that never does is demoted by the launcher's guard (:class:`services.priority.HogGuard`).
 """
 
 from __future__ import annotations
