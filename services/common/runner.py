@@ -242,8 +242,8 @@ def _freeze_start_up() -> None:
     walks only what the loop made since, not every object of the imports. A full collection of
     the coordinator took 46-58 ms in the middle of a realtime run (every robot lost 4 frames'
     references at once); see the README's Performance section. Done before ``start()``, which
-    declares the process's liveliness: the one collection here (up to 60 ms measured; more on a
-    loaded machine) must not stall a fleet that already counts on this process."""
+    declares the process's liveliness: the one collection here (47-55 ms for the imports and the
+    scenario alone, idle machine) must not stall a fleet that already counts on this process."""
     gc.collect()
     gc.freeze()
     log.debug("%d objects frozen before start", gc.get_freeze_count())
