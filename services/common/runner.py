@@ -27,6 +27,7 @@ import zenoh
 
 from conga.keys import DEFAULT_FLEET
 from conga.scenario import CLOCKS, Scenario, ScenarioError, load
+from services.common.stall_dump import StallDump
 from services.common.zenoh_config import BusConfig, BusError, open_session
 from services.telemetry import Telemetry
 
@@ -190,13 +191,14 @@ def run_service(
         return 2
     stop = threading.Event()
     faulthandler.enable()  # a crash in native code (zenoh, rerun, pybullet) leaves its stacks too
+    stall = StallDump()  # a loop that stops coming round leaves its stacks too
 
     def stopping(signum: int) -> None:
         log.info("signal %s: stopping", signal.Signals(signum).name)
         stop.set()
         # The launcher kills a child that has not exited 15 s after SIGTERM; should this one
         # hang on its way out, every thread's stack is in its log by then.
-        faulthandler.dump_traceback_later(STOP_DUMP_S, exit=False)
+        stall.stopping(STOP_DUMP_S)
 
     def on_signal(signum: int, _frame: FrameType | None) -> None:
         stopping(signum)
@@ -218,9 +220,11 @@ def run_service(
                 try:
                     service.start()
                     while not stop.is_set():
+                        stall.tick()
                         if not service.step(0.05):
                             break
                 finally:
+                    stall.close()
                     service.close()
         except BusError as exc:
             log.error("%s", exc)
