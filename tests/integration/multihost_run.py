@@ -13,6 +13,7 @@ at the results.
 from __future__ import annotations
 
 import json
+import re
 import signal
 import subprocess
 import sys
@@ -158,11 +159,35 @@ def _wait(
         if found is not None:
             return float(found)
         time.sleep(0.1)
-    tails = []
-    for log_path in logs:
-        lines = log_path.read_text(errors="replace").splitlines() if log_path.exists() else []
-        tails.append(f"--- {log_path.name} (last 15 lines)\n" + "\n".join(lines[-15:]))
+    tails = [_digest(p) for p in logs]
     pytest.fail(f"timed out after {timeout_s} s waiting for {what}\n" + "\n".join(tails))
+
+
+_NOTABLE = re.compile(
+    r"WARN|ERROR|CRITICAL|lets go|roster:|Timeout \(|Traceback|^Thread 0x|^  File "
+)
+_DIGITS = re.compile(r"\d+")
+_ANSI = re.compile(r"\x1b\[[0-9;]*m")
+
+
+def _digest(log_path: Path, keep: int = 10) -> str:
+    """A log's last ``keep`` notable lines (warnings, errors, rosters, stack dumps), each run of
+    lines alike but for their numbers shown once (its last) with a count: CI shows only the head
+    and the tail of a long failure, so every log must fit."""
+    lines = log_path.read_text(errors="replace").splitlines() if log_path.exists() else []
+    shapes: list[str] = []
+    shown: list[tuple[str, int]] = []  # (last line of a run, its length)
+    for line in (_ANSI.sub("", raw) for raw in lines):
+        if not _NOTABLE.search(line):
+            continue
+        shape = _DIGITS.sub("#", line.split(": ", 1)[-1])
+        if shapes and shapes[-1] == shape:
+            shown[-1] = (line, shown[-1][1] + 1)
+        else:
+            shapes.append(shape)
+            shown.append((line, 1))
+    out = [line + (f"  (x{n})" if n > 1 else "") for line, n in shown[-keep:]]
+    return f"--- {log_path.name} ({len(lines)} lines; the last notable)\n" + "\n".join(out)
 
 
 def _helper(run: Run, host: str, name: str, script: str, *args: str) -> subprocess.Popen[str]:
