@@ -6,7 +6,15 @@ from __future__ import annotations
 from pathlib import Path
 
 from conga import acl, zenoh_files
-from conga.hostplan import RUN_DIR, HostPlan, Paths, command, host_plans, role_hosts
+from conga.hostplan import (
+    RUN_DIR,
+    SYSCTL_FILE,
+    HostPlan,
+    Paths,
+    command,
+    host_plans,
+    role_hosts,
+)
 from conga.scenario import Scenario
 
 INSECURE = """\
@@ -122,7 +130,13 @@ def _host_section(p: HostPlan, scenario: Scenario, paths: Paths, fleet: str) -> 
     if secure:
         out += [f"- (the `.key` files: mode 0600, owned by `{user}`)"]
     out += [f"- `{paths.out}/systemd/{_template(u)}` into `/etc/systemd/system/`" for u in p.units]
-    out += [""]
+    out += [
+        f"- `{paths.out}/sysctl/{SYSCTL_FILE}` into `/etc/sysctl.d/`, then `sudo sysctl --system`"
+        f" (TCP retransmits a lost segment after {scenario.deploy.tcp_rto_min_ms:g} ms, not 200;"
+        " Linux 6.11+, older kernels: `sudo ip route change <the site's subnet> dev <interface>"
+        f" rto_min {scenario.deploy.tcp_rto_min_ms:g}ms`)",
+        "",
+    ]
     if acl.OBSERVER in p.roles:
         out += [
             f"`{paths.config(acl.OBSERVER)}` is the tools' identity (a recorder, a census):",

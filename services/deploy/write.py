@@ -3,8 +3,9 @@
 Writes ``OUT/scenario.toml`` (the site file every host's services read), ``OUT/router.json5``
 (listening on ``tls/<router host>:<port>`` only, mutual TLS, the access control generated from the
 site by :mod:`conga.acl`), ``OUT/<role>.json5`` for every other role (a client of the router, its
-own certificate by absolute path), ``OUT/systemd/*.service`` and ``OUT/README.md`` (per host: the
-files it needs, the one command that starts it, how to stop it). A site with ``secure = false``
+own certificate by absolute path), ``OUT/systemd/*.service``, ``OUT/sysctl/99-robot-conga.conf``
+(the TCP tuning every host installs, :func:`conga.hostplan.sysctl_text`) and ``OUT/README.md``
+(per host: the files it needs, the one command that starts it, how to stop it). A site with ``secure = false``
 gets plain ``tcp/`` configs without TLS or access control, and a README that says so first.
 Nothing is hand-edited per host: change the site file and deploy again.
 """
@@ -17,7 +18,14 @@ import sys
 from pathlib import Path
 
 from conga import acl, zenoh_files
-from conga.hostplan import Paths, check_deployable, role_hosts, unit_files
+from conga.hostplan import (
+    SYSCTL_FILE,
+    Paths,
+    check_deployable,
+    role_hosts,
+    sysctl_text,
+    unit_files,
+)
 from conga.keys import DEFAULT_FLEET, check_id
 from conga.scenario import Scenario, ScenarioError, load
 from services.deploy.readme import readme
@@ -97,6 +105,7 @@ def deploy(site: Path, out: Path, certs: Path, *, fleet: str = DEFAULT_FLEET) ->
         put(out / f"{role}.json5", zenoh_files.to_json5(cfg, note))
     for name, text in unit_files(scenario, paths, fleet=fleet).items():
         put(out / "systemd" / name, text)
+    put(out / "sysctl" / SYSCTL_FILE, sysctl_text(scenario))
     put(out / "README.md", readme(scenario, paths, site=site, fleet=fleet))
     return written
 

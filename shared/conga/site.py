@@ -254,6 +254,11 @@ class DeploySpec:
     """Mutual TLS on every link and access control on the router (``conga certs``, ``deploy``)."""
     user: str = "conga"
     install_dir: str = "/opt/robot-conga"
+    tcp_rto_min_ms: float = 20.0
+    """The floor of TCP's retransmission timeout on every host of the site (Linux's own is
+    200 ms). A lost segment on a robot's link stalls everything behind it until it is sent again:
+    at Linux's floor, 5 % loss stalled a robot's inputs for over 250 ms (its watchdog) more than
+    once a second; above the floor the timeout still follows the measured round trip."""
     hosts: tuple[HostSpec, ...] = ()
 
     def host_of(self, service: str) -> HostSpec | None:
@@ -283,8 +288,9 @@ def deploy(
     """``[deploy]`` and ``[[hosts]]``: which computer runs what (checked: one router, one
     coordinator, every robot's agent on exactly one host, ...). No hosts: a one-machine site."""
     where = "[deploy]"
-    keys(where, t, {"router_port", "secure", "user", "install_dir"})
+    keys(where, t, {"router_port", "secure", "user", "install_dir", "tcp_rto_min_ms"})
     port = num(where, t, "router_port", default=7447, ge=1, le=65535)
+    rto_min_ms = num(where, t, "tcp_rto_min_ms", default=20.0, ge=1.0, le=200.0)
     secure = t.get("secure", True)
     if not isinstance(secure, bool):
         raise ScenarioError(f"{where} secure: must be true or false, got {secure!r}")
@@ -318,6 +324,7 @@ def deploy(
         secure=secure,
         user=_str(where, t, "user", "conga"),
         install_dir=_str(where, t, "install_dir", "/opt/robot-conga"),
+        tcp_rto_min_ms=float(rto_min_ms),
         hosts=tuple(out),
     )
     if out:

@@ -40,7 +40,7 @@ from multihost import (
 from netlab import BASE_ADDRESS, Lan, NetlabError
 from sitefleet import SiteFleet
 
-from conga.hostplan import Paths
+from conga.hostplan import SYSCTL_FILE, Paths
 from services.report import format_table, report
 from services.telemetry import merge_recordings
 
@@ -307,6 +307,7 @@ def _execute(lan: Lan, work: Path) -> Run:
     site.write_text(_site())
     _cli("certs", str(certs), "--site", str(site))
     _cli("deploy", str(site), "--out", str(out), "--certs", str(certs))
+    lan.sysctl(out / "sysctl" / SYSCTL_FILE)  # every host installs the deployment's TCP tuning
     fleet = SiteFleet(paths=Paths(out=str(out), certs=str(certs), install_dir=str(REPO)),
                       run_dir=work / "run", run_id="multihost",
                       netns={role: lan.ns(h) for role, h in ROLE_HOST.items()})  # fmt: skip

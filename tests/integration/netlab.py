@@ -15,6 +15,7 @@ import re
 import shutil
 import subprocess
 from dataclasses import dataclass, field
+from pathlib import Path
 
 SUBNET = "10.77.0"
 BASE_ADDRESS = f"{SUBNET}.1"
@@ -93,6 +94,12 @@ class Lan:
     def left_over(self) -> list[str]:
         names = run("ip", "netns", "list")
         return [line.split()[0] for line in names.splitlines() if line.startswith(self.tag)]
+
+    def sysctl(self, conf: Path) -> None:
+        """Every host applies a sysctl.d file, as a deployed host does at boot (the settings of
+        ``net.ipv4`` are each namespace's own)."""
+        for host in self.hosts:
+            run(*self.exec_prefix(host), "sysctl", "-q", "-p", str(conf))
 
     # --- faults ----------------------------------------------------------------------------
 

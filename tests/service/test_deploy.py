@@ -8,6 +8,7 @@ import ipaddress
 import json
 import os
 import stat
+import subprocess
 from pathlib import Path
 from typing import Any
 
@@ -168,3 +169,23 @@ def test_a_router_opens_with_the_generated_access_control(certs: Path, tmp_path:
         cfg.insert_json5("connect/timeout_ms", "5000")
         with zenoh.open(cfg) as observer:
             assert [str(z) for z in observer.info.routers_zid()] == [str(router.zid())]
+
+
+def test_the_hosts_tcp_tuning_is_what_sysctl_applies(certs: Path, tmp_path: Path) -> None:
+    """The written sysctl.d file, applied by the real ``sysctl`` in a namespace of its own (a
+    host with this kernel), sets the retransmission floor; the README tells every host."""
+    out = tmp_path / "site"
+    assert conga(["deploy", str(EXAMPLE), "--out", str(out), "--certs", str(certs)]) == 0
+    conf = out / "sysctl" / "99-robot-conga.conf"
+    ns = f"conga-sysctl-{os.getpid()}"
+    subprocess.run(["ip", "netns", "add", ns], check=True)
+    try:
+        key = "net.ipv4.tcp_rto_min_us"
+        read = ["ip", "netns", "exec", ns, "sysctl", "-n", key]
+        assert subprocess.run(read, capture_output=True, text=True, check=True).stdout == "200000\n"
+        subprocess.run(["ip", "netns", "exec", ns, "sysctl", "-q", "-p", str(conf)], check=True)
+        assert subprocess.run(read, capture_output=True, text=True, check=True).stdout == "20000\n"
+    finally:
+        subprocess.run(["ip", "netns", "delete", ns], check=True)
+    readme = (out / "README.md").read_text()
+    assert readme.count(f"`{out.resolve()}/sysctl/99-robot-conga.conf` into `/etc/sysctl.d/`") == 6

@@ -136,3 +136,14 @@ def test_observer_sits_with_the_viewer_or_the_router() -> None:
     assert hosts[acl.OBSERVER].name == "base" and hosts["localisation"].name == "mocap"
     plain = hostplan.role_hosts(parse(site()))
     assert plain[acl.OBSERVER].name == "base" and plain["agent-tb1"].address == "10.0.0.11"
+
+
+def test_every_host_gets_the_site_tcp_retransmission_floor() -> None:
+    text = hostplan.sysctl_text(load(EXAMPLE))
+    settings = [ln for ln in text.splitlines() if ln and not ln.startswith("#")]
+    assert settings == ["net.ipv4.tcp_rto_min_us = 20000"]  # the default: 20 ms, not Linux's 200
+    tuned = parse(site(tcp_rto_min_ms=7.5))
+    assert "net.ipv4.tcp_rto_min_us = 7500\n" in hostplan.sysctl_text(tuned)
+    for bad in (0.5, 250, "20ms"):
+        with pytest.raises(ScenarioError, match=r"\[deploy\] tcp_rto_min_ms"):
+            parse(site(tcp_rto_min_ms=bad))
