@@ -110,6 +110,7 @@ def make_service(
         problems=problems,
         inbox=inbox,
         input_log=InputLog(path_for(args.run_dir, args.process), header),
+        guard=True,
     )
 
 

@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import logging
 import math
+import threading
 import time
 from collections import deque
 from collections.abc import Callable
@@ -67,6 +68,7 @@ from services.common.yielding import Yielding
 from services.robot_agent.config import ServiceConfig
 from services.robot_agent.drivers import NO_FRAME, CommandTag, Driver
 from services.robot_agent.inputs import AgentInputs, HeldFrame, HeldReferences
+from services.robot_agent.loop_guard import LoopGuard
 from services.telemetry import Telemetry
 
 log = logging.getLogger(__name__)
@@ -105,7 +107,11 @@ class AgentService:
         wall_clock_s: Callable[[], float] = time.monotonic,
         inbox: Inbox | None = None,
         input_log: InputLog | None = None,
+        guard: bool = False,
     ) -> None:
+        """``guard``: a thread of its own stops the base when this loop stalls (realtime only;
+        :mod:`services.robot_agent.loop_guard`). Off by default: a test stepping the loop by hand
+        on a fake clock is a stalled loop to a real thread."""
         self.core = AgentCore(cfg.agent)
         self._input_log = input_log
         """Every call into the core, for ``conga replay --out`` (:mod:`conga.input_record`)."""
@@ -142,6 +148,12 @@ class AgentService:
         self.watchdog_stops = 0
         self.frames_subscriptions = 0
         """How often the frames were subscribed to (1: only at the start)."""
+        self._send_lock = threading.Lock()  # the loop's commands and the guard thread's zero
+        self.guard = (
+            LoopGuard(cfg.watchdog_s, self._guard_stop, name=cfg.robot_id)
+            if guard and cfg.clock == "realtime"
+            else None
+        )
         self._closed = False
 
     # --- Service ---------------------------------------------------------------------------------
@@ -189,6 +201,8 @@ class AgentService:
             rid, a.law, a.gains, self._driver.name, self._cfg.clock, a.stale_s,
             self._cfg.reference_wait_s * 1e3, self._cfg.watchdog_s * 1e3, a.filter,
         )  # fmt: skip
+        if self.guard is not None:
+            self.guard.start()  # armed by the loop's first round after the first input
 
     def _offered(self, offer: Callable[[Any, float], str | None]) -> Callable[[Any], None]:
         rid = self._cfg.robot_id
@@ -294,6 +308,8 @@ class AgentService:
 
     def react(self) -> None:
         """Act on what the inbox delivered: queries, the watchdog, the frame's command."""
+        if self.guard is not None and self._armed_s is not None:
+            self.guard.came_round()  # from the first input on, like the watchdog
         queries, self._queries = self._queries, []
         for query in queries:
             self._answer(query)
@@ -308,6 +324,8 @@ class AgentService:
         if self._closed:
             return
         self._closed = True
+        if self.guard is not None:
+            self.guard.close()
         tag = self._last_tag
         try:
             stop = CommandTag(
@@ -510,10 +528,30 @@ class AgentService:
         return BodyPose(robot_id=body.robot_id, x_m=0.0, y_m=0.0, theta_rad=0.0, valid=False)
 
     def _send(self, cmd: Command, status: Status, tag: CommandTag) -> Command:
-        sent = self._driver.send(cmd, status=status, tag=tag)
+        with self._send_lock:
+            sent = self._driver.send(cmd, status=status, tag=tag)
         zero = sent.u_mps == 0.0 and sent.omega_radps == 0.0
         self._zero_sent_s = self._wall_s() if zero else None
         return sent
+
+    def _guard_stop(self, stalled_s: float) -> bool:
+        """On the guard's thread: a zero to the base (stale pose: none is being used), unless
+        the loop is stuck inside a send itself."""
+        if not self._send_lock.acquire(timeout=self._cfg.watchdog_s):
+            return False
+        try:
+            tag = self._last_tag
+            quiet = CommandTag(
+                frame_source=tag.frame_source,
+                frame_epoch=tag.frame_epoch,
+                frame=tag.frame,
+                stamp_ns=tag.stamp_ns,
+                frame_wall_ns=0,
+            )
+            self._driver.send(ZERO, status=Status.STALE_POSE, tag=quiet)
+            return True
+        finally:
+            self._send_lock.release()
 
     # --- the watchdog ----------------------------------------------------------------------------
 

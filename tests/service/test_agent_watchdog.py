@@ -19,6 +19,8 @@ stepped with ``step(0.0)``: nothing here waits on, or measures, the real clock.
 from __future__ import annotations
 
 import logging
+import threading
+import time
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, replace
@@ -174,6 +176,7 @@ class Sent:
     omega_radps: float
     status: Status
     tag: CommandTag
+    thread: str = "MainThread"
 
     @property
     def zero(self) -> bool:
@@ -196,7 +199,8 @@ class FakeDriver:
 
     def send(self, cmd: Command, *, status: Status, tag: CommandTag) -> Command:
         out, _ = saturate(cmd, self._limits)
-        self.sent.append(Sent(self._wall(), out.u_mps, out.omega_radps, status, tag))
+        thread = threading.current_thread().name
+        self.sent.append(Sent(self._wall(), out.u_mps, out.omega_radps, status, tag, thread))
         return out
 
     def odometry(self) -> list[Odometry]:
@@ -315,7 +319,9 @@ def service_config(clock: str = "realtime", **changes: Any) -> ServiceConfig:
 class Rig:
     """One AgentService on the fake session, driver and wall clock (started, coordinator up)."""
 
-    def __init__(self, cfg: ServiceConfig, *, coordinator: bool | None = True) -> None:
+    def __init__(
+        self, cfg: ServiceConfig, *, coordinator: bool | None = True, guard: bool = False
+    ) -> None:
         self.cfg = cfg
         self.wall = FakeWall()
         self.session = FakeSession()
@@ -324,7 +330,7 @@ class Rig:
         session: Any = self.session  # what AgentService uses of a zenoh.Session
         self.service = AgentService(
             cfg, fleet=FLEET, session=session, telemetry=self.telemetry, driver=self.driver,
-            wall_clock_s=self.wall,
+            wall_clock_s=self.wall, guard=guard,
         )  # fmt: skip
         self.service.start()
         if coordinator is not None:
@@ -995,3 +1001,37 @@ def test_the_loop_sleeps_while_the_watchdog_holds(rigs: Any) -> None:
         wait_s = rig.service._next_deadline_s() - rig.wall.now_s
         assert 0.0 < wait_s <= rig.cfg.watchdog_repeat_s + 1e-9
         rig.advance(0.01)
+
+
+# --- the loop guard (a thread of its own) ---------------------------------------------------------
+
+
+def test_a_stalled_loop_has_its_base_stopped_by_the_guard_thread_once(rigs: Any) -> None:
+    """The loop stops coming round (this test stops stepping it): the guard's thread sends one
+    zero (stale pose, no frame latency) within its limit of real time, not one per look; the
+    loop's next round takes over and its commands are the frames' again."""
+    rig = rigs(service_config("realtime"), guard=True)
+    guard = rig.service.guard
+    assert guard is not None and guard.limit_s == rig.cfg.watchdog_s
+    time.sleep(4 * guard.limit_s)  # no input yet: the base holds start()'s zero, nothing to guard
+    assert guard.stops == 0
+    rig.run(range(3))
+    assert rig.answered() == Counter(range(3))
+    before = len(rig.driver.sent)
+    give_up = time.monotonic() + 30.0
+    while guard.stops == 0 and time.monotonic() < give_up:
+        time.sleep(0.01)
+    time.sleep(4 * guard.limit_s)  # the thread looks 16 more times meanwhile
+    assert guard.stops == 1
+    from_guard = [s for s in rig.driver.sent[before:] if s.thread != "MainThread"]
+    assert len(from_guard) == 1 and from_guard[0].thread == f"{RID}-guard"
+    assert from_guard[0].zero and from_guard[0].status is Status.STALE_POSE
+    assert not from_guard[0].answer and from_guard[0].tag.frame == 2
+    rig.run(range(3, 5))  # the loop is back: the frames' commands, from the loop
+    assert rig.answered() == Counter(range(5))
+    assert rig.driver.sent[-1].thread == "MainThread" and not rig.driver.sent[-1].zero
+
+
+def test_no_guard_in_lockstep_where_a_slow_loop_is_the_machines_pace(rigs: Any) -> None:
+    assert rigs(service_config("lockstep"), guard=True).service.guard is None
+    assert rigs(service_config("realtime")).service.guard is None  # off unless asked for
