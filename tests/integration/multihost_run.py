@@ -187,6 +187,9 @@ def _digest(log_path: Path, keep: int = 10) -> str:
             shapes.append(shape)
             shown.append((line, 1))
     out = [line + (f"  (x{n})" if n > 1 else "") for line, n in shown[-keep:]]
+    dump = next((i for i, line in enumerate(lines) if line.startswith("Timeout (")), None)
+    if dump is not None:  # a stalled loop's stacks (services.common.stall_dump): the first, whole
+        out += ["(the first stall dump)", *lines[dump : dump + 40]]
     return f"--- {log_path.name} ({len(lines)} lines; the last notable)\n" + "\n".join(out)
 
 
