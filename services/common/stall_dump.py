@@ -3,9 +3,10 @@
 A loop that blocks (a call that never returns, a lock, the GIL held by native code) cannot log
 why: its own watchdog runs on it. ``faulthandler``'s watchdog is a C thread that needs no GIL;
 armed with a deadline it writes every Python thread's stack to the log's descriptor when the
-deadline passes. The loop re-arms it as it comes round (at most every quarter of the deadline:
-each arming starts a new thread), so a loop that has not come round for ``after_s`` (at least
-three quarters of it) leaves one dump headed ``Timeout (0:00:0N)!`` and goes on as it would have. A realtime agent stopped for 17 s
+deadline passes. The loop re-arms it as it comes round, at most every half deadline (an arming
+joins the last watchdog thread and starts a new one: 46 us of CPU, 77 us of the loop's time,
+measured), so a loop that has not come round for ``after_s`` (at least half of it) leaves one dump
+headed ``Timeout (0:00:0N)!`` and goes on as it would have. A realtime agent stopped for 17 s
 this way once and left no trace of where (README, Performance); this is for the next time.
 
 A stop signal takes the same watchdog over (one deadline at a time): :meth:`stopping` arms the
@@ -20,9 +21,10 @@ import threading
 import time
 from typing import TextIO
 
-STALL_DUMP_S = 1.0
-"""A loop that has not come round for this long has every thread's stack dumped (a loop step
-waits at most 50 ms; a full collection of the imports took 55 ms)."""
+STALL_DUMP_S = 2.0
+"""A loop that has not come round for this long (at least half of it) has every thread's stack
+dumped (a loop step waits at most 50 ms; a full collection of the imports took 55 ms; an agent's
+first step, starved while a whole fleet started on 2 cores, 0.7 s)."""
 
 
 class StallDump:
@@ -46,7 +48,7 @@ class StallDump:
     def tick(self) -> None:
         """The loop came round: push the deadline out (a cheap no-op most of the time)."""
         now = time.monotonic()
-        if self._armed_s is not None and now - self._armed_s < self.after_s / 4.0:
+        if self._armed_s is not None and now - self._armed_s < self.after_s / 2.0:
             return
         with self._lock:
             if self._stopping:

@@ -5,8 +5,9 @@ Writes ``OUT/scenario.toml`` (the site file every host's services read), ``OUT/r
 site by :mod:`conga.acl`), ``OUT/<role>.json5`` for every other role (a client of the router, its
 own certificate by absolute path), ``OUT/systemd/*.service``, ``OUT/sysctl/99-robot-conga.conf``
 (the TCP tuning every host installs, :func:`conga.hostplan.sysctl_text`) and ``OUT/README.md``
-(per host: the files it needs, the one command that starts it, how to stop it). A site with ``secure = false``
-gets plain ``tcp/`` configs without TLS or access control, and a README that says so first.
+(per host: the files it needs, the one command that starts it, how to stop it). A site with
+``secure = false`` gets plain ``tcp/`` configs without TLS or access control, and a README that
+says so first.
 Nothing is hand-edited per host: change the site file and deploy again.
 """
 

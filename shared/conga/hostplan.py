@@ -243,10 +243,10 @@ def sysctl_text(scenario: Scenario) -> str:
 
     One setting: the floor of TCP's retransmission timeout (``[deploy] tcp_rto_min_ms``). Every
     link of a site is TCP (TLS over TCP when secure), and a lost segment holds back everything
-    sent after it until it is sent again; Linux waits at least 200 ms for that. On a link that
-    loses 5 % of its packets (a bad Wi-Fi cell) that held a robot's frames back for over 250 ms,
-    its agent's watchdog, more than once a second, and each such stop cost centimetres of
-    tracking. Above the floor the timeout still follows the round trip Linux measures, so a
+    sent after it until it is sent again; Linux waits at least 200 ms for that. Through 5 % loss
+    each way (a bad Wi-Fi cell) a 360-message/s stream stalled past 100 ms 36 times in 30 s and
+    past 250 ms (an agent's watchdog) 5 times, longest 648 ms; at a 20 ms floor, never past 100
+    ms (``tests/integration/tcp_stall.py``). Each watchdog stop cost a robot centimetres. Above the floor the timeout still follows the round trip Linux measures, so a
     slow link is not flooded with early retransmissions. ``net.ipv4.tcp_rto_min_us`` needs
     Linux 6.11 or later; on older kernels the same floor is a route attribute (``ip route
     change <the site's subnet> dev <its interface> rto_min <N>ms``), as the README says.

@@ -257,8 +257,9 @@ class DeploySpec:
     tcp_rto_min_ms: float = 20.0
     """The floor of TCP's retransmission timeout on every host of the site (Linux's own is
     200 ms). A lost segment on a robot's link stalls everything behind it until it is sent again:
-    at Linux's floor, 5 % loss stalled a robot's inputs for over 250 ms (its watchdog) more than
-    once a second; above the floor the timeout still follows the measured round trip."""
+    at Linux's floor, 5 % loss stalled a stream past an agent's 250 ms watchdog every 6 s or so
+    (:func:`conga.hostplan.sysctl_text`); above the floor the timeout still follows the measured
+    round trip."""
     hosts: tuple[HostSpec, ...] = ()
 
     def host_of(self, service: str) -> HostSpec | None:

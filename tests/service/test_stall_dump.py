@@ -51,12 +51,13 @@ def _run_probe(tmp_path: Path, stuck_s: float) -> subprocess.CompletedProcess[st
 
 
 def test_a_loop_stuck_in_a_step_leaves_its_stack_in_the_log_and_goes_on(tmp_path: Path) -> None:
-    done = _run_probe(tmp_path, 3.0 * STALL_DUMP_S)
+    done = _run_probe(tmp_path, STALL_DUMP_S + 1.5)
     assert done.returncode == 0, done.stderr
     assert "steps 5 code 0" in done.stdout  # the loop went on after the stall
     err = done.stderr
-    assert err.count("Timeout (0:00:01)!") == 1, err  # one dump per stall
-    dump = err[err.index("Timeout (0:00:01)!") :]
+    header = f"Timeout (0:00:0{STALL_DUMP_S:.0f})!"
+    assert err.count(header) == 1, err  # one dump per stall
+    dump = err[err.index(header) :]
     assert "in stuck_in_a_step" in dump and "in step" in dump and "in run_service" in dump, dump
 
 
@@ -81,15 +82,15 @@ def recorder(monkeypatch: pytest.MonkeyPatch) -> tuple[_Recorder, list[float]]:
     return rec, now
 
 
-def test_the_deadline_is_pushed_out_at_most_four_times_per_deadline(
+def test_the_deadline_is_pushed_out_at_most_twice_per_deadline(
     recorder: tuple[_Recorder, list[float]],
 ) -> None:
     rec, now = recorder
     s = StallDump(2.0)
-    for _ in range(4):  # a loop coming round every 0.125 s (exact in binary) for 0.5 s
+    for _ in range(8):  # a loop coming round every 0.125 s (exact in binary) for 1 s
         s.tick()
         now[0] += 0.125
-    assert rec.calls == [("arm", 2.0)]  # armed once; the next at 0.5 s (a quarter)
+    assert rec.calls == [("arm", 2.0)]  # armed once; the next at 1 s (half the deadline)
     s.tick()
     assert rec.calls == [("arm", 2.0), ("arm", 2.0)]
     s.close()
