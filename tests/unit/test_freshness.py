@@ -421,16 +421,21 @@ def test_what_is_taken_rises_within_a_stream_and_a_drop_changes_nothing(
     order = StreamOrder(cfg)
     t = 0.0
     last: tuple[str, int, int, float] | None = None
+    prev: tuple[str, int, int] | None = None  # the offer before, whatever its verdict
     for epoch, number, stamp, dt in offers:
         t += dt
         before = (order.epoch, order.number, order.stamp_ns, order.adoptions)
         verdict = order.offer(epoch, number, stamp, t)
+        came_after, prev = prev, (epoch, number, stamp)
         if verdict is not ACCEPT:
             assert (order.epoch, order.number, order.stamp_ns, order.adoptions) == before
             continue
         assert (order.epoch, order.number, order.stamp_ns) == (epoch, number, stamp)
         if order.adoptions == 1 and before[3] == 0 and cfg.start_max is not None:
-            assert number < cfg.start_max
+            # the first stream: at once from below start_max, or (a receiver started late)
+            # after a run of at least two rising messages of its epoch
+            run = came_after is not None and came_after[0] == epoch and came_after[1] < number
+            assert number < cfg.start_max or run, (number, came_after)
         if order.adoptions == before[3]:  # the followed stream went on: in order, plausibly
             assert last is not None and last[0] == epoch
             assert number > last[1] and stamp >= last[2]
