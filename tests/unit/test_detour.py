@@ -10,13 +10,17 @@ gets a new arc-length table). Clearance is checked every millimetre of the new p
 
 from __future__ import annotations
 
+import logging
 import math
+from pathlib import Path as FilePath
 
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from conga.coordinator.config import CoordinatorConfig
+from conga.coordinator.obstacles import Obstacles
 from conga.detour import (
     Detour,
     DetourError,
@@ -31,8 +35,9 @@ from conga.geometry import wrap
 from conga.path import Path, line_segment
 from conga.propagation import PropagationConfig, initial_state, propagate, shifted
 from conga.replan import extend, extend_straight
-from conga.scenario import parse
+from conga.scenario import load, parse
 
+SCENARIO = FilePath(__file__).resolve().parents[2] / "deploy" / "scenarios" / "tb3_conga.toml"
 FAST = settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 CLEARANCE_M = 0.5
 
@@ -285,3 +290,32 @@ def test_one_detour_round_two_robots_lost_close_together() -> None:
     plan_detour(old, a, **kwargs)  # type: ignore[arg-type]
     with pytest.raises(DetourError):
         plan_detour(old, a, also_clear=walls, **kwargs)  # type: ignore[arg-type]
+
+
+def test_a_detour_that_cannot_be_planned_yet_is_logged_once_per_40_tries_then_when_found(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    """The planner retries every ``detour_retry_s`` while the line behind holds: its log says the
+    first failure, then one line per 40 tries (10 s), and the try that found it, not 4 a second."""
+    cfg = CoordinatorConfig.from_scenario(load(SCENARIO))
+    obstacles = Obstacles(cfg)
+    obstacles.add("tb0", (5.0, 0.0))
+    path, retry_ns = straight(), round(cfg.detour_retry_s * 1e9)
+
+    def step(k: int, s_behind_m: float) -> int:
+        out = obstacles.step(
+            path, order=("tb1",), s_meas={"tb1": s_behind_m}, s_ref={"tb1": s_behind_m},
+            advance_m=0.0, guard_m=0.3, now_ns=k * retry_ns,
+        )  # fmt: skip
+        return len(out.splices)
+
+    with caplog.at_level(logging.INFO, logger="conga.coordinator.obstacles"):
+        assert sum(step(k, 4.5) for k in range(81)) == 0  # 0.5 m behind it: too sharp to swerve
+        tries = [r.getMessage() for r in caplog.records]
+        assert len(tries) == 3 and all("no detour round tb0 yet" in m for m in tries)
+        assert [m.split("(")[1].split(" ")[0] for m in tries] == ["1", "41", "81"]
+        caplog.clear()
+        assert step(81, 1.0) == 1  # backed off to 4 m: room to swerve
+    assert [r.getMessage() for r in caplog.records] == [
+        "detour round tb0 found after 81 failed tries"
+    ]

@@ -26,6 +26,7 @@ from conga.replan import extend_straight
 log = logging.getLogger(__name__)
 
 DETOUR = "detour"
+_LOG_EVERY = 40  # failed detour plans between two log lines (10 s at the default retry)
 _CLUSTER_GAP_M = 0.2
 HOLD = "hold"
 _MAX_EXTENSIONS = 8
@@ -41,6 +42,9 @@ class Tracked:
     blocking: bool = False
     checked: tuple[Path, Obstacle] | None = None
     """The path and capsule ``s_m`` and ``blocking`` were computed for (skip when unchanged)."""
+    failed: int = 0
+    """Detour plans that failed since the last one found (the log says the first, then every
+    ``_LOG_EVERY``-th: the planner retries every ``detour_retry_s``)."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -194,7 +198,7 @@ class Obstacles:
                     break
                 out.path = extend_straight(out.path, cfg.goal_m)
         try:
-            return plan_detour(
+            det = plan_detour(
                 out.path,
                 target,
                 s_obstacle_m=s_o
@@ -208,8 +212,17 @@ class Obstacles:
                 also_clear=near,
             )
         except DetourError as exc:
-            log.info("no detour round %s yet: %s", tr.robot_id, exc)
+            tr.failed += 1
+            if tr.failed % _LOG_EVERY == 1:
+                log.info(
+                    "no detour round %s yet (%d tries; the line behind holds): %s",
+                    tr.robot_id, tr.failed, exc,
+                )  # fmt: skip
             return None
+        if tr.failed:
+            log.info("detour round %s found after %d failed tries", tr.robot_id, tr.failed)
+            tr.failed = 0
+        return det
 
     def _apply(
         self, out: StepResult, det: Detour, s_meas: dict[str, float], refs: dict[str, float]
