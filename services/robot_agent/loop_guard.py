@@ -4,7 +4,7 @@ The agent's own watchdog (``AgentService._watch``) stops the base when its input
 runs on the loop, so a loop that blocks (a call that never returns, a lock) cannot run it, and the
 base keeps its last command until its firmware's own timeout, if it has one. :class:`LoopGuard` is
 a thread of its own: when the loop has not come round for ``limit_s`` it calls ``stop_base``
-once (a zero command through the driver) and logs it; when the loop comes round again it says so,
+once (a zero command through the driver; None from it: the base was at zero already) and logs it; when the loop comes round again it says so,
 and the loop's next command takes over. Armed by the first input (before it the base holds the
 zero the agent started with). Realtime only: in lockstep a slow loop is the machine's pace, not a
 fault. Needs the GIL like any Python thread, so a loop stuck in native code that holds
@@ -27,7 +27,7 @@ class LoopGuard:
     def __init__(
         self,
         limit_s: float,
-        stop_base: Callable[[float], bool],
+        stop_base: Callable[[float], bool | None],
         *,
         name: str,
         clock: Callable[[], float] = time.monotonic,
@@ -74,6 +74,12 @@ class LoopGuard:
             self.stops += 1
         stalled_s = now - seen
         sent = self._stop_base(stalled_s)
+        if sent is None:  # the loop's last command was a zero: the base is stopped already
+            log.info(
+                "%s: the loop has not come round for %.0f ms (its last command was a zero)",
+                self._name, stalled_s * 1e3,
+            )  # fmt: skip
+            return True
         log.error(
             "%s: the loop has not come round for %.0f ms: %s",
             self._name, stalled_s * 1e3,

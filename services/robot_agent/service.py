@@ -534,9 +534,12 @@ class AgentService:
         self._zero_sent_s = self._wall_s() if zero else None
         return sent
 
-    def _guard_stop(self, stalled_s: float) -> bool:
-        """On the guard's thread: a zero to the base (stale pose: none is being used), unless
-        the loop is stuck inside a send itself."""
+    def _guard_stop(self, stalled_s: float) -> bool | None:
+        """On the guard's thread: a zero to the base (stale pose: none is being used); None if
+        the loop's last command was a zero already (its watchdog's hold, a stop), False if the
+        loop is stuck inside a send itself."""
+        if self._zero_sent_s is not None:
+            return None
         if not self._send_lock.acquire(timeout=self._cfg.watchdog_s):
             return False
         try:

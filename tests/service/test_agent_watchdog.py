@@ -1009,7 +1009,8 @@ def test_the_loop_sleeps_while_the_watchdog_holds(rigs: Any) -> None:
 def test_a_stalled_loop_has_its_base_stopped_by_the_guard_thread_once(rigs: Any) -> None:
     """The loop stops coming round (this test stops stepping it): the guard's thread sends one
     zero (stale pose, no frame latency) within its limit of real time, not one per look; the
-    loop's next round takes over and its commands are the frames' again."""
+    loop's next round takes over and its commands are the frames' again. A stall while the
+    loop's own watchdog holds the base at zero sends nothing more."""
     rig = rigs(service_config("realtime"), guard=True)
     guard = rig.service.guard
     assert guard is not None and guard.limit_s == rig.cfg.watchdog_s
@@ -1030,6 +1031,14 @@ def test_a_stalled_loop_has_its_base_stopped_by_the_guard_thread_once(rigs: Any)
     rig.run(range(3, 5))  # the loop is back: the frames' commands, from the loop
     assert rig.answered() == Counter(range(5))
     assert rig.driver.sent[-1].thread == "MainThread" and not rig.driver.sent[-1].zero
+    # The inputs stop: the loop's watchdog holds the base at zero; a stall then sends no more.
+    rig.advance(2 * rig.cfg.watchdog_s)
+    assert rig.driver.sent[-1].zero and rig.driver.sent[-1].thread == "MainThread"
+    sent, stops = len(rig.driver.sent), guard.stops
+    give_up = time.monotonic() + 30.0
+    while guard.stops == stops and time.monotonic() < give_up:
+        time.sleep(0.01)
+    assert guard.stops == stops + 1 and len(rig.driver.sent) == sent
 
 
 def test_no_guard_in_lockstep_where_a_slow_loop_is_the_machines_pace(rigs: Any) -> None:

@@ -63,3 +63,16 @@ def test_a_stop_that_could_not_be_sent_says_so(caplog: pytest.LogCaptureFixture)
 def test_a_limit_must_be_positive() -> None:
     with pytest.raises(ValueError, match="positive"):
         LoopGuard(0.0, lambda s: True, name="x")
+
+
+def test_a_base_already_at_zero_is_not_sent_another(caplog: pytest.LogCaptureFixture) -> None:
+    clock = Clock()
+    guard = LoopGuard(0.25, lambda s: None, name="tb7", clock=clock)
+    guard.came_round()
+    clock.now_s += 0.3
+    with caplog.at_level(logging.INFO):
+        assert guard.check() and guard.stops == 1
+    assert (
+        "tb7: the loop has not come round for 300 ms (its last command was a zero)" in caplog.text
+    )
+    assert not [r for r in caplog.records if r.levelno >= logging.ERROR]
