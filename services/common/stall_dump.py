@@ -19,7 +19,6 @@ from __future__ import annotations
 import faulthandler
 import threading
 import time
-from typing import TextIO
 
 STALL_DUMP_S = 2.0
 """A loop that has not come round for this long (at least half of it) has every thread's stack
@@ -30,20 +29,13 @@ first step, starved while a whole fleet started on 2 cores, 0.7 s)."""
 class StallDump:
     """Re-arms ``faulthandler.dump_traceback_later`` from the loop; one deadline at a time."""
 
-    def __init__(self, after_s: float = STALL_DUMP_S, *, file: TextIO | None = None) -> None:
+    def __init__(self, after_s: float = STALL_DUMP_S) -> None:
         if after_s <= 0.0:
             raise ValueError(f"stall dump deadline must be positive, got {after_s}")
         self.after_s = after_s
-        self._file = file
         self._lock = threading.Lock()
         self._armed_s: float | None = None
         self._stopping = False
-
-    def _arm(self, seconds: float) -> None:
-        if self._file is None:
-            faulthandler.dump_traceback_later(seconds, exit=False)
-        else:
-            faulthandler.dump_traceback_later(seconds, exit=False, file=self._file)
 
     def tick(self) -> None:
         """The loop came round: push the deadline out (a cheap no-op most of the time)."""
@@ -53,14 +45,14 @@ class StallDump:
         with self._lock:
             if self._stopping:
                 return
-            self._arm(self.after_s)
+            faulthandler.dump_traceback_later(self.after_s, exit=False)
             self._armed_s = now
 
     def stopping(self, seconds: float) -> None:
         """A stop signal (any thread): dump if the process is still alive ``seconds`` from now."""
         with self._lock:
             self._stopping = True
-            self._arm(seconds)
+            faulthandler.dump_traceback_later(seconds, exit=False)
 
     def close(self) -> None:
         """The loop ended without a stop signal: no dump pending (a stop's deadline stays)."""

@@ -32,6 +32,7 @@ zero too. AgentStatus goes out every ``status_period_s`` of frame time and on ev
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import threading
@@ -328,13 +329,7 @@ class AgentService:
             self.guard.close()
         tag = self._last_tag
         try:
-            stop = CommandTag(
-                frame_source=tag.frame_source,
-                frame_epoch=tag.frame_epoch,
-                frame=tag.frame,
-                stamp_ns=tag.stamp_ns,
-                frame_wall_ns=0,  # carries no latency sample
-            )
+            stop = self._quiet_tag()
             sent = self._send(ZERO, Status.STOPPED, stop)
             self._record(stop.stamp_ns, sent, Status.STOPPED)
             log.info(
@@ -534,6 +529,10 @@ class AgentService:
         self._zero_sent_s = self._wall_s() if zero else None
         return sent
 
+    def _quiet_tag(self) -> CommandTag:
+        """The last frame's tag without its latency sample: a stop answers no frame."""
+        return dataclasses.replace(self._last_tag, frame_wall_ns=0)
+
     def _guard_stop(self, stalled_s: float) -> bool | None:
         """On the guard's thread: a zero to the base (stale pose: none is being used); None if
         the loop's last command was a zero already (its watchdog's hold, a stop), False if the
@@ -543,15 +542,7 @@ class AgentService:
         if not self._send_lock.acquire(timeout=self._cfg.watchdog_s):
             return False
         try:
-            tag = self._last_tag
-            quiet = CommandTag(
-                frame_source=tag.frame_source,
-                frame_epoch=tag.frame_epoch,
-                frame=tag.frame,
-                stamp_ns=tag.stamp_ns,
-                frame_wall_ns=0,
-            )
-            self._driver.send(ZERO, status=Status.STALE_POSE, tag=quiet)
+            self._driver.send(ZERO, status=Status.STALE_POSE, tag=self._quiet_tag())
             return True
         finally:
             self._send_lock.release()
@@ -593,15 +584,7 @@ class AgentService:
             and now_s - self._zero_sent_s < self._cfg.watchdog_repeat_s
         )
         if changed or not recent:
-            tag = self._last_tag
-            quiet = CommandTag(
-                frame_source=tag.frame_source,
-                frame_epoch=tag.frame_epoch,
-                frame=tag.frame,
-                stamp_ns=tag.stamp_ns,
-                frame_wall_ns=0,
-            )
-            self._send(ZERO, stale, quiet)
+            self._send(ZERO, stale, self._quiet_tag())
         if changed:
             self._status = stale
             self._publish_status(self._last_tag.stamp_ns, force=True)

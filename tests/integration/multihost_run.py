@@ -163,17 +163,15 @@ def _wait(
     pytest.fail(f"timed out after {timeout_s} s waiting for {what}\n" + "\n".join(tails))
 
 
-_NOTABLE = re.compile(
-    r"WARN|ERROR|CRITICAL|lets go|roster:|Timeout \(|Traceback|^Thread 0x|^  File "
-)
+_NOTABLE = re.compile(r"WARN|ERROR|CRITICAL|lets go|roster:|Traceback")
 _DIGITS = re.compile(r"\d+")
 _ANSI = re.compile(r"\x1b\[[0-9;]*m")
 
 
 def _digest(log_path: Path, keep: int = 10) -> str:
-    """A log's last ``keep`` notable lines (warnings, errors, rosters, stack dumps), each run of
-    lines alike but for their numbers shown once (its last) with a count: CI shows only the head
-    and the tail of a long failure, so every log must fit."""
+    """A log's last ``keep`` notable lines (warnings, errors, rosters, tracebacks), each run of
+    lines alike but for their numbers shown once (its last) with a count, then its first stall
+    dump whole: CI shows only the head and the tail of a long failure, so every log must fit."""
     lines = log_path.read_text(errors="replace").splitlines() if log_path.exists() else []
     shapes: list[str] = []
     shown: list[tuple[str, int]] = []  # (last line of a run, its length)
