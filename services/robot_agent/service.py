@@ -258,7 +258,7 @@ class AgentService:
                     keys.frames(self._fleet),
                     decoding_callback(
                         Frame,
-                        self._offered(self.inputs.offer_frame),
+                        self._offered(self._on_frame),
                         self.problems,
                         max_bytes=SMALL_MESSAGE_BYTES,
                     ),
@@ -268,6 +268,14 @@ class AgentService:
             self._frames_sub.undeclare()
             self._frames_sub = None
             self.inputs.forget_frame()
+
+    def _on_frame(self, msg: Frame, wall_s: float) -> str | None:
+        if self._frames_sub is None:
+            # Queued before the frames were let go, delivered after: held, it would stand for
+            # the newest frame while the references run on past it, and nothing would be
+            # answered until frames came again.
+            return None
+        return self.inputs.offer_frame(msg, wall_s)
 
     def _stored(self, offer: Callable[[Any], str | None]) -> Callable[[Any], None]:
         def deliver(msg: Message) -> None:

@@ -1044,3 +1044,22 @@ def test_a_stalled_loop_has_its_base_stopped_by_the_guard_thread_once(rigs: Any)
 def test_no_guard_in_lockstep_where_a_slow_loop_is_the_machines_pace(rigs: Any) -> None:
     assert rigs(service_config("lockstep"), guard=True).service.guard is None
     assert rigs(service_config("realtime")).service.guard is None  # off unless asked for
+
+
+def test_a_frame_delivered_after_the_frames_are_let_go_does_not_pin_the_agent(rigs: Any) -> None:
+    """A frame already queued when the frames' linger ends is delivered after it: held, it stood
+    for the newest frame while the references ran on more than _REFERENCES_AHEAD past it, and the
+    agent answered nothing until frames came again (a ROS 2 site run: 7.25 s without a command,
+    its inputs fresh, its watchdog silent, the robot declared stuck)."""
+    rig = rigs(service_config("realtime"))
+    frames_key = keys.frames(FLEET)
+    queued = rig.session.subs[frames_key][0]  # the frames' subscriber, while it is declared
+    k = 0
+    while rig.service.frames_subscribed:
+        rig.frame(k)
+        k += 1
+    assert rig.answered() == Counter(range(k))
+    queued(FakeSample(frames_key, frame_msg(k).encode()))  # the next frame, out of the queue late
+    rig.step()
+    rig.run(range(k, k + 10))  # references only now: the frames are not subscribed
+    assert rig.answered() == Counter(range(k + 10))
